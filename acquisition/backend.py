@@ -1,0 +1,54 @@
+"""What the control loop needs from a rig: the backend interface.
+
+A backend owns the device: it reports one ``RigReading`` per tick, applies drive voltages
+and the valve command for the next tick, and can be put in a safe state (0 V, valve
+released). The simulated rig (``elps.acquisition.sim``) also reports ground truth and camera
+frames; hardware backends report frames from their camera source.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+import numpy as np
+
+from elps.acquisition.camera import CameraFrame
+from elps.acquisition.rig import RigReading
+from elps.rundir import Column
+
+
+class Backend(ABC):
+    """A rig driven tick by tick by ``elps.acquisition.loop.run_protocol``."""
+
+    name: str = "backend"
+    truth_columns: Sequence[Column] = ()
+    frame_truth_columns: Sequence[Column] = ()
+
+    @abstractmethod
+    def open(self) -> RigReading:
+        """Connect, zero the counters, and return the reading at tick 0."""
+
+    @abstractmethod
+    def step(self, drive_V: np.ndarray, valve_on: bool) -> RigReading:
+        """Apply drive voltages (drive 1, drive 2; V) and the valve for one tick; return the
+        reading at the next tick."""
+
+    @abstractmethod
+    def host_time_s(self) -> float:
+        """Host time (s since the run's start) at which the last reading arrived."""
+
+    @abstractmethod
+    def safe_state(self) -> None:
+        """0 V on both drives and the valve released. Must not raise."""
+
+    def close(self) -> None:  # noqa: B027 (optional hook)
+        """Release the device."""
+
+    def truth_row(self) -> np.ndarray | None:
+        """Simulated runs: the true values at the last reading (``truth_columns``)."""
+        return None
+
+    def take_frames(self) -> list[tuple[CameraFrame, float]]:
+        """Camera frames captured since the last call, each with its host arrival time (s)."""
+        return []

@@ -1,0 +1,124 @@
+"""Configuration sections of a protocol that parametrise the rig, vessel, camera, controller
+and safety interlocks.
+
+Each section is a pydantic model that refuses unknown keys, so a typo in a protocol is an
+error rather than a silently ignored setting. Defaults describe the published rig (see
+DESIGN.md, physics sheet) and are calibrated against the authors' identified model.
+The stage/waveform schema that uses these sections lives in ``elps.acquisition.protocol``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RigConfig(_Section):
+    """Simulated rig: stages, syringes, valve, fluid path, sensors, DAC and device clock.
+
+    The hydraulic defaults are ``elps.acquisition.calibration.fit_rig`` fitted to the
+    authors' identified model (servo gain held at 20 mm/s per V), rounded to 3 digits.
+    """
+
+    servo_gain_mm_s_per_V: tuple[PositiveFloat, PositiveFloat] = (20.0, 20.0)
+    servo_time_constant_s: PositiveFloat = 7.7e-4
+    stiction_mm_s: float = Field(0.0, ge=0, description="commanded speeds below this stall")
+    cogging_fraction: float = Field(0.0, ge=0, lt=1, description="velocity ripple amplitude")
+    cogging_pitch_mm: PositiveFloat = 1.0
+    plunger_area_mm2: PositiveFloat = 1.67
+    stroke_mm: PositiveFloat = 60.0
+    side_compliance_m3_per_Pa: tuple[PositiveFloat, PositiveFloat] = (4.27e-12, 3.82e-12)
+    syringe_compliance_m3_per_Pa: PositiveFloat = 2.71e-14
+    tubing_inertance_Pa_s2_per_m3: PositiveFloat = 2.78e9
+    tubing_resistance_Pa_s_per_m3: PositiveFloat = 1.0e11
+    pipette_resistance_Pa_s_per_m3: PositiveFloat = 4.83e10
+    leak_resistance_Pa_s_per_m3: PositiveFloat = 7.0e13
+    valve_toggle_mm: PositiveFloat = 15.0
+    valve_switch_time_s: float = Field(0.02, ge=0)
+    sensor_range_psi: PositiveFloat = 1.0
+    sensor_noise_counts: float = Field(1.5, ge=0)
+    sensor_offset_cmH2O: tuple[float, float] = (0.0, 0.0)
+    encoder_resolution_um: PositiveFloat = 0.5
+    dac_bits: PositiveInt = 16
+    dac_range_V: PositiveFloat = 10.0
+    device_clock_offset_s: float = 12.5
+    device_clock_drift_ppm: float = 50.0
+    transport_latency_s: float = Field(0.0005, ge=0)
+    transport_jitter_s: float = Field(0.0002, ge=0)
+    viscosity_Pa_s: PositiveFloat = 0.69e-3
+    density_kg_m3: PositiveFloat = 993.0
+
+
+class VesselConfig(_Section):
+    """Simulated rat thoracic duct segment; ``variability`` spreads vessels of a cohort by seed."""
+
+    passive_diameter_um: PositiveFloat = Field(680.0, description="inner, at Pavg = 3 cmH2O")
+    length_mm: PositiveFloat = Field(5.0, description="free length between pipette tips")
+    wall_thickness_um: PositiveFloat = 40.0
+    distensibility_per_cmH2O: float = Field(0.03, ge=0)
+    tone_fraction: float = Field(0.08, ge=0, lt=1, description="basal constriction of passive D")
+    contraction_fraction: float = Field(0.15, ge=0, lt=1, description="ESD/EDD = 1 - this")
+    frequency_per_min: PositiveFloat = Field(6.0, description="at Pavg = 3 cmH2O, no shear")
+    frequency_per_min_per_cmH2O: float = 0.8
+    shear_inhibition_dyn_cm2: PositiveFloat = Field(0.4, description="shear that stops pumping")
+    shear_dilation_fraction: float = Field(0.18, ge=0, description="tone lost at full shear")
+    shear_time_constant_s: PositiveFloat = 20.0
+    contraction_time_s: PositiveFloat = 0.8
+    relaxation_time_s: PositiveFloat = 2.0
+    variability: float = Field(0.1, ge=0, lt=0.5, description="relative spread across seeds")
+
+
+class CameraConfig(_Section):
+    """Simulated bright-field camera and the stored video."""
+
+    enabled: bool = True
+    fps: PositiveFloat = 30.0
+    width_px: PositiveInt = 640
+    height_px: PositiveInt = 480
+    um_per_px: PositiveFloat = 2.0
+    vessel_axis: Literal["horizontal", "vertical"] = "horizontal"
+    noise_sigma: float = Field(3.0, ge=0, description="grey levels")
+    blur_sigma_px: float = Field(1.0, ge=0)
+    illumination_gradient: float = Field(0.15, ge=0, lt=1)
+    drift_um_per_min: float = Field(3.0, ge=0)
+    lumen_texture: float = Field(6.0, ge=0, description="grey levels")
+    clock_offset_s: float = -3.2
+    clock_drift_ppm: float = 100.0
+    jitter_s: float = Field(0.002, ge=0)
+    drop_probability: float = Field(0.002, ge=0, lt=1)
+    codec: Literal["HFYU", "FFV1", "MJPG"] = "HFYU"
+    segment_s: PositiveFloat = 60.0
+
+
+class ControllerConfig(_Section):
+    """The paper's MPC and observer (Eqs. 2-8)."""
+
+    model: str = Field(
+        "auto",
+        description=(
+            "'reference' (the authors' identified model), 'rig' (the simulated rig's own "
+            "small-signal model), a model JSON path, or 'auto': 'rig' on the sim backend, "
+            "'reference' on hardware"
+        ),
+    )
+    gains: str | None = Field(None, description="gains.json from elps-design, optional")
+    Hp: PositiveInt = 5
+    Q_diagonal: list[tuple[float, float]] | Literal["authors"] = "authors"
+    R_diagonal: list[tuple[float, float]] | Literal["authors"] = "authors"
+    kalman_Qn: float | Literal["authors"] = "authors"
+    kalman_Rn: tuple[float, float] | Literal["authors"] = "authors"
+    moving_average_samples: PositiveInt = 7
+    u_limit_V: PositiveFloat = 10.0
+
+
+class SafetyConfig(_Section):
+    """Interlocks and protocol limits (the firmware's defaults)."""
+
+    stroke_limit_mm: PositiveFloat = 30.0
+    pressure_limit_cmH2O: PositiveFloat = 60.0
+    max_waveform_hz: PositiveFloat = 5.0

@@ -1,0 +1,173 @@
+"""One acquisition from a protocol file: resolve the model, design the controller, open the
+backend and the run directory, run the loop. This is what ``elps-acquire`` does."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+import elps
+from elps.acquisition.control import (
+    AUTHORS_KALMAN_QN,
+    AUTHORS_KALMAN_RN,
+    MPCController,
+    MPCGains,
+    authors_weights,
+    design_mpc,
+    kalman_predictor_gain,
+)
+from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
+from elps.acquisition.model import StateSpaceModel, load_model, model_to_dict, reference_model_path
+from elps.acquisition.protocol import Protocol, load_protocol, reference_arrays, resolved_config
+from elps.acquisition.rig import linear_model
+from elps.acquisition.sim import SimBackend
+from elps.acquisition.vessel import draw_vessel, poiseuille_resistance
+from elps.errors import InputError
+from elps.rundir import RunWriter
+from elps.video import VideoWriter
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """The result of ``acquire``: where the run went and how it ended."""
+
+    run_dir: Path
+    outcome: RunOutcome
+
+
+def resolve_model(protocol: Protocol, backend: str) -> StateSpaceModel:
+    """The controller's plant model, resampled (exact ZOH) to the protocol's loop rate.
+
+    ``controller.model`` is 'reference', 'rig', a JSON path (relative to the protocol file)
+    or 'auto' ('rig' on the simulated backend, 'reference' on hardware). The authors'
+    identified model carries a slow leak mode that the simulated rig does not have (DESIGN.md
+    treats it as an identification artefact); a controller built on it holds dP about
+    0.2 cmH2O low on the simulator, since this MPC has no integral action.
+    """
+    spec = protocol.controller.model
+    if spec == "auto":
+        spec = "rig" if backend == "sim" else "reference"
+    Ts = 1.0 / protocol.loop_rate_hz
+    if spec == "rig":
+        props = draw_vessel(protocol.vessel, np.random.default_rng(0))
+        r_vessel = poiseuille_resistance(
+            props.passive_diameter_um, props.length_mm, protocol.rig.viscosity_Pa_s
+        )
+        return linear_model(protocol.rig, Ts, r_vessel)
+    path = reference_model_path() if spec == "reference" else Path(spec)
+    if not path.is_absolute() and Path(protocol.source).is_file():
+        path = Path(protocol.source).parent / path
+    return load_model(path).resample(Ts)
+
+
+def design_controller(protocol: Protocol, model: StateSpaceModel) -> tuple[MPCGains, np.ndarray]:
+    """MPC gains and observer gain L for ``model`` per the protocol's controller section."""
+    cfg = protocol.controller
+    Q_auth, R_auth = authors_weights(cfg.Hp)
+    Q = Q_auth if cfg.Q_diagonal == "authors" else [np.diag(q) for q in cfg.Q_diagonal]
+    R = R_auth if cfg.R_diagonal == "authors" else [np.diag(r) for r in cfg.R_diagonal]
+    Qn = AUTHORS_KALMAN_QN if cfg.kalman_Qn == "authors" else cfg.kalman_Qn * np.eye(model.m)
+    Rn = AUTHORS_KALMAN_RN if cfg.kalman_Rn == "authors" else np.diag(cfg.kalman_Rn)
+    return design_mpc(model, cfg.Hp, Q, R), kalman_predictor_gain(model, Qn, Rn)
+
+
+def default_run_dir(protocol: Protocol, root: Path = Path("runs")) -> Path:
+    """A new timestamped directory under ``root`` named after the protocol."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = root / f"{stamp}_{protocol.name}"
+    run_dir, i = base, 1
+    while run_dir.exists():
+        run_dir, i = base.with_name(f"{base.name}_{i}"), i + 1
+    return run_dir
+
+
+def acquire(
+    protocol_path: str | Path,
+    out: str | Path | None = None,
+    *,
+    seed: int | None = None,
+    backend: str | None = None,
+    realtime: bool = False,
+    progress: bool = True,
+) -> Acquisition:
+    """Run a protocol and write its run directory.
+
+    Everything that can be checked is checked before anything moves: the protocol, the
+    model, the gains and the output directory.
+    """
+    protocol = load_protocol(protocol_path)
+    if seed is not None:
+        protocol = protocol.model_copy(update={"seed": seed})
+    backend_name = backend or protocol.backend
+    if backend_name != "sim":
+        raise InputError(
+            f"--backend {backend_name}: this version drives the simulated rig only (sim)"
+        )
+    model = resolve_model(protocol, backend_name)
+    gains, L = design_controller(protocol, model)
+    controller = MPCController(gains, L, protocol.controller.u_limit_V)
+    refs = reference_arrays(protocol)
+    run_dir = Path(out) if out is not None else default_run_dir(protocol)
+    rig = SimBackend(
+        protocol.rig, protocol.vessel, protocol.camera, protocol.loop_rate_hz, protocol.seed
+    )
+    metadata = {
+        "package_version": elps.__version__,
+        "protocol_file": str(Path(protocol_path).resolve()),
+        "protocol": resolved_config(protocol),
+        "backend": backend_name,
+        "seed": protocol.seed,
+        "loop_rate_hz": protocol.loop_rate_hz,
+        "n_ticks": len(refs.t_s),
+        "duration_s": protocol.duration_s,
+        "stages": [
+            {"index": i, "name": s.name, "start_s": float(t0), "duration_s": s.duration_s}
+            for i, (s, t0) in enumerate(zip(protocol.stages, protocol.stage_starts_s, strict=True))
+        ],
+        "model": model_to_dict(model),
+        "gains": {
+            "Hp": gains.Hp,
+            "Kca": gains.Kca,
+            "Kcab": gains.Kcab,
+            "K1": gains.K1,
+            "L": L,
+            "Q": gains.Q,
+            "R": gains.R,
+        },
+        "vessel_properties": rig.vessel.props.__dict__,
+        "camera": protocol.camera.model_dump() if protocol.camera.enabled else None,
+    }
+    writer = RunWriter(run_dir, metadata, protocol.source_text, CONTROL_COLUMNS, rig.truth_columns)
+    cam = protocol.camera
+    video = (
+        VideoWriter(
+            run_dir / "camera",
+            cam.fps,
+            cam.width_px,
+            cam.height_px,
+            cam.codec,
+            segment_frames=max(1, round(cam.segment_s * cam.fps)),
+        )
+        if cam.enabled
+        else None
+    )
+    log.info("run directory %s", run_dir)
+    outcome = run_protocol(
+        refs,
+        rig,
+        controller,
+        writer,
+        safety=protocol.safety,
+        moving_average_samples=protocol.controller.moving_average_samples,
+        valve_toggle_mm=protocol.rig.valve_toggle_mm,
+        video=video,
+        realtime=realtime,
+        progress=progress,
+    )
+    return Acquisition(run_dir, outcome)

@@ -1,0 +1,41 @@
+"""The four-way valve's toggle rule, as the original firmware applies it.
+
+The valve toggles when a stage is more than ``toggle_mm`` from zero and that same stage has
+crossed zero since the last toggle. Toggling swaps which syringe feeds which side of the
+vessel, so the controller's u1/u2 are swapped on the drives while the valve is on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ValveLogic:
+    """Tracks the valve state from stage positions; ``update`` once per tick."""
+
+    def __init__(self, toggle_mm: float = 15.0) -> None:
+        self.toggle_mm = toggle_mm
+        self.on = False
+        self._armed = [True, True]  # both stages start at zero
+        self._sign = [0.0, 0.0]
+
+    def update(self, x1_mm: float, x2_mm: float) -> bool:
+        """Apply the rule to this tick's positions (mm); returns True if the valve toggled."""
+        toggled = False
+        for i, x in enumerate((x1_mm, x2_mm)):
+            s = float(np.sign(x))
+            if s == 0 or (self._sign[i] != 0 and s != self._sign[i]):
+                self._armed[i] = True
+            if s != 0:
+                self._sign[i] = s
+        for i, x in enumerate((x1_mm, x2_mm)):
+            if self._armed[i] and abs(x) > self.toggle_mm:
+                self.on = not self.on
+                self._armed = [False, False]
+                toggled = True
+                break
+        return toggled
+
+    def drive_voltages(self, u: np.ndarray) -> np.ndarray:
+        """Drive voltages for the controller's (u1, u2): swapped while the valve is on."""
+        return u[::-1].copy() if self.on else u

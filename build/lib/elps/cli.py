@@ -1,0 +1,2 @@
+def acquire_main():
+    print("x")
