@@ -45,7 +45,7 @@ class Backend(ABC):
     def close(self) -> None:  # noqa: B027 (optional hook)
         """Release the device."""
 
-    def truth_row(self) -> np.ndarray | None:
+    def truth_row(self) -> list[float] | None:
         """Simulated runs: the true values at the last reading (``truth_columns``)."""
         return None
 

@@ -251,7 +251,11 @@ class CameraClock:
 
 @dataclass(frozen=True)
 class CameraFrame:
-    """One exposure: its frame counter, true and camera times (s), image (None if dropped)."""
+    """One exposure: its frame counter, true and camera times (s), image (None if dropped).
+
+    A dropped frame's ``camera_time_s`` is the timestamp it would have carried; a real camera
+    reports nothing for it, so log only the frames that were not dropped.
+    """
 
     frame_index: int
     t_true_s: float

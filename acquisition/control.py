@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-from elps.acquisition.model import StateSpaceModel, load_model, reference_model_path
 
+from elps.acquisition.model import StateSpaceModel, load_model, reference_model_path
 from elps.errors import InputError
 
 logger = logging.getLogger(__name__)

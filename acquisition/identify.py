@@ -36,8 +36,8 @@ from typing import Literal
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-from elps.acquisition.model import StateSpaceModel
 
+from elps.acquisition.model import StateSpaceModel
 from elps.errors import InputError
 
 logger = logging.getLogger(__name__)

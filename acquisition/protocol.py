@@ -277,8 +277,8 @@ def parse_protocol(
     ``source`` names the text in error messages; ``base_dir`` is where table files are found
     (default: the current directory). Raises ProtocolError listing every problem found.
     """
-    loader = yaml.SafeLoader(text)
     try:
+        loader = yaml.SafeLoader(text)
         root = loader.get_single_node()
         data = None if root is None else loader.construct_document(root)
     except yaml.MarkedYAMLError as exc:
@@ -293,8 +293,6 @@ def parse_protocol(
         raise ProtocolError(
             source, [ProtocolProblem(line, "(YAML)", f"{exc.reason}; expected printable text")]
         ) from None
-    finally:
-        loader.dispose()
     if not isinstance(data, dict):
         line = 1 if root is None else root.start_mark.line + 1
         raise ProtocolError(
@@ -313,9 +311,9 @@ def parse_protocol(
         protocol = Protocol.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
         problems += _problems_from(exc, root)
-        protocol = None
+        raise ProtocolError(source, sorted(problems, key=lambda p: p.line)) from None
     if problems:
-        raise ProtocolError(source, sorted(dict.fromkeys(problems), key=lambda p: p.line))
+        raise ProtocolError(source, problems)
     protocol._source = source
     protocol._source_text = text
     logger.info(
@@ -365,9 +363,7 @@ def _limit_problems(protocol: Protocol) -> list[tuple[Loc, str]]:
                 (("stages", i, key, *loc), msg)
                 for loc, msg in _speed(getattr(stage, key), protocol)
             ]
-    if not problems:
-        problems += _pressure_problems(protocol)
-    return problems
+    return problems + _pressure_problems(protocol)
 
 
 def _problems_error(problems: list[tuple[Loc, str]]) -> PydanticCustomError:
@@ -444,6 +440,8 @@ def _pressure_problems(protocol: Protocol) -> list[tuple[Loc, str]]:
     problems: list[tuple[Loc, str]] = []
     for i, start_s in enumerate(protocol.stage_starts_s):
         ticks = refs.stage_index == i
+        if not ticks.any():
+            continue  # shorter than a tick, reported as such
         for label, pressure in (("P1 = Pavg + dP/2", refs.P1), ("P2 = Pavg - dP/2", refs.P2)):
             worst = int(np.argmax(np.abs(pressure[ticks])))
             value = float(pressure[ticks][worst])

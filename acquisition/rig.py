@@ -47,6 +47,7 @@ VALVE_OFF, VALVE_ON, VALVE_SWITCHING = 0, 1, 2
 _CLOSED_VALVE_RESISTANCE_PA_S_PER_M3 = 1e16
 
 HSC_COUNTS = 16383
+_NOISE_BLOCK = 4096
 
 
 @dataclass(frozen=True)
@@ -186,11 +187,13 @@ class SimRig:
         self._k_m_s_per_V = np.asarray(cfg.servo_gain_mm_s_per_V) * M_PER_MM
         self._dac_step_V = 2 * cfg.dac_range_V / 2**cfg.dac_bits
         self._u = np.zeros(N_INPUTS)
+        self._noise_block: list[list[float]] = []
+        self._noise_next = 0
 
     def dac(self, u_V: np.ndarray) -> np.ndarray:
         """Voltages as the 16-bit bipolar DAC produces them (quantised, clipped to range)."""
-        u = np.clip(np.asarray(u_V, float), -self.cfg.dac_range_V, self.cfg.dac_range_V)
-        return np.rint(u / self._dac_step_V) * self._dac_step_V
+        lim, step = self.cfg.dac_range_V, self._dac_step_V
+        return np.array([round(min(lim, max(-lim, u)) / step) * step for u in u_V])
 
     def commanded_speed_m_s(self, u_V: np.ndarray) -> np.ndarray:
         """Stage speed demand for drive voltages, with optional stiction and cogging."""
@@ -239,7 +242,7 @@ class SimRig:
 
     def true_pressures_cmH2O(self) -> tuple[float, float]:
         """Side pressures P1, P2 (cmH2O), noise-free."""
-        return self.state[P1] / PA_PER_CMH2O, self.state[P2] / PA_PER_CMH2O
+        return float(self.state[P1]) / PA_PER_CMH2O, float(self.state[P2]) / PA_PER_CMH2O
 
     def path_flow_m3_s(self, path_resistance_Pa_s_per_m3: float) -> float:
         """Mean flow through pipettes and vessel from side 1 to side 2 (m^3/s)."""
@@ -251,23 +254,45 @@ class SimRig:
         t = cfg.device_clock_offset_s + (1 + cfg.device_clock_drift_ppm * 1e-6) * true_time_s
         return round(t * 1e6) * 1e-6
 
+    def _noise(self) -> tuple[float, float]:
+        """Sensor noise (counts) for both sensors, drawn in blocks for speed."""
+        if self._noise_next >= len(self._noise_block):
+            self._noise_block = (
+                self.rng.standard_normal((_NOISE_BLOCK, 2)) * self.cfg.sensor_noise_counts
+            ).tolist()
+            self._noise_next = 0
+        n = self._noise_block[self._noise_next]
+        self._noise_next += 1
+        return n[0], n[1]
+
     def read(self, true_time_s: float) -> RigReading:
-        """Sample sensors and encoders as the firmware reports them."""
+        """Sample sensors and encoders as the firmware reports them.
+
+        Each sensor's analogue output (true pressure plus offset, through the HSC transfer
+        function, plus noise in counts) is quantised to 14 bits and converted back to cmH2O
+        with the firmware's formula; positions are quantised to the encoder resolution.
+        """
         cfg = self.cfg
-        noise = self.rng.standard_normal(2) * cfg.sensor_noise_counts
-        p_true = np.array(self.true_pressures_cmH2O()) + np.asarray(cfg.sensor_offset_cmH2O)
-        counts = hsc_counts(p_true, cfg.sensor_range_psi)
-        counts = np.clip(np.rint(counts + noise), 0, HSC_COUNTS).astype(np.int64)
-        p = hsc_pressure(counts, cfg.sensor_range_psi)
+        state = self.state.tolist()
+        r = cfg.sensor_range_psi
+        counts = []
+        for p_Pa, offset, noise in zip(
+            (state[P1], state[P2]), cfg.sensor_offset_cmH2O, self._noise(), strict=True
+        ):
+            psi = (p_Pa / PA_PER_CMH2O + offset) / CMH2O_PER_PSI
+            c = round((0.1 + 0.8 * (psi + r) / (2 * r)) * HSC_COUNTS + noise)
+            counts.append(min(HSC_COUNTS, max(0, c)))
+        to_cm = (2 * r) / 0.8 * CMH2O_PER_PSI / HSC_COUNTS
+        p1 = (counts[0] - 0.1 * HSC_COUNTS) * to_cm - r * CMH2O_PER_PSI
+        p2 = (counts[1] - 0.1 * HSC_COUNTS) * to_cm - r * CMH2O_PER_PSI
         res_m = cfg.encoder_resolution_um * M_PER_UM
-        x_mm = np.rint(self.state[[X1, X2]] / res_m) * res_m / M_PER_MM
         return RigReading(
             device_time_s=self.device_time_s(true_time_s),
-            x1_mm=float(x_mm[0]),
-            x2_mm=float(x_mm[1]),
-            p1_cmH2O=float(p[0]),
-            p2_cmH2O=float(p[1]),
-            p1_counts=int(counts[0]),
-            p2_counts=int(counts[1]),
+            x1_mm=round(state[X1] / res_m) * res_m / M_PER_MM,
+            x2_mm=round(state[X2] / res_m) * res_m / M_PER_MM,
+            p1_cmH2O=p1,
+            p2_cmH2O=p2,
+            p1_counts=counts[0],
+            p2_counts=counts[1],
             valve_on=self.valve_on,
         )

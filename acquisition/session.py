@@ -4,6 +4,7 @@ backend and the run directory, run the loop. This is what ``elps-acquire`` does.
 from __future__ import annotations
 
 import logging
+import shutil
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -22,10 +23,17 @@ from elps.acquisition.control import (
 )
 from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
 from elps.acquisition.model import StateSpaceModel, load_model, model_to_dict, reference_model_path
-from elps.acquisition.protocol import Protocol, load_protocol, reference_arrays, resolved_config
+from elps.acquisition.protocol import (
+    Protocol,
+    load_protocol,
+    reference_arrays,
+    resolved_config,
+    sample_protocol_path,
+)
 from elps.acquisition.rig import linear_model
 from elps.acquisition.sim import SimBackend
 from elps.acquisition.vessel import draw_vessel, poiseuille_resistance
+from elps.acquisition.waveforms import Table
 from elps.errors import InputError
 from elps.rundir import RunWriter
 from elps.video import VideoWriter
@@ -87,6 +95,17 @@ def default_run_dir(protocol: Protocol, root: Path = Path("runs")) -> Path:
     return run_dir
 
 
+def _copy_tables(protocol: Protocol, run_dir: Path) -> None:
+    """Copy CSV tables the protocol reads beside the run's protocol.yaml, same relative path,
+    so that the run directory alone reproduces the protocol."""
+    for stage in protocol.stages:
+        for waveform in (stage.dP, stage.Pavg):
+            if isinstance(waveform, Table) and not Path(waveform.file).is_absolute():
+                target = run_dir / waveform.file
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(waveform.path, target)
+
+
 def acquire(
     protocol_path: str | Path,
     out: str | Path | None = None,
@@ -101,6 +120,9 @@ def acquire(
     Everything that can be checked is checked before anything moves: the protocol, the
     model, the gains and the output directory.
     """
+    protocol_path = Path(protocol_path)
+    if not protocol_path.exists() and protocol_path.suffix == "" and protocol_path.parent == Path():
+        protocol_path = sample_protocol_path(protocol_path.name)
     protocol = load_protocol(protocol_path)
     if seed is not None:
         protocol = protocol.model_copy(update={"seed": seed})
@@ -144,6 +166,7 @@ def acquire(
         "camera": protocol.camera.model_dump() if protocol.camera.enabled else None,
     }
     writer = RunWriter(run_dir, metadata, protocol.source_text, CONTROL_COLUMNS, rig.truth_columns)
+    _copy_tables(protocol, run_dir)
     cam = protocol.camera
     video = (
         VideoWriter(

@@ -89,7 +89,10 @@ class SimBackend(Backend):
         self._host_time_s = 0.0
         self._frames: list = []
         self._frame_truth: list[np.ndarray] = []
-        self._volume0 = self.vessel.volume_m3()
+        self._latency: list[float] = []
+        self._latency_next = 0
+        self._update_vessel_cache()
+        self._volume0 = self._volume
         self._diameters = (self.vessel.outer_diameter_um(), self.vessel.inner_diameter_um)
 
     @property
@@ -97,13 +100,20 @@ class SimBackend(Backend):
         """True time of the current tick."""
         return self._tick * self.tick_s
 
-    def _path_resistance(self) -> float:
-        return 2 * self._cfg.pipette_resistance_Pa_s_per_m3 + self.vessel.resistance_Pa_s_per_m3()
+    def _update_vessel_cache(self) -> None:
+        v = self.vessel
+        self._r_vessel = v.resistance_Pa_s_per_m3()
+        self._r_path = 2 * self._cfg.pipette_resistance_Pa_s_per_m3 + self._r_vessel
+        self._volume = v.volume_m3()
 
     def _reading(self) -> RigReading:
-        cfg = self._cfg
-        latency = cfg.transport_latency_s + abs(self._host_rng.normal(0, cfg.transport_jitter_s))
-        self._host_time_s = self.t_true_s + latency
+        if self._latency_next >= len(self._latency):
+            cfg = self._cfg
+            jitter = np.abs(self._host_rng.normal(0, cfg.transport_jitter_s, 4096))
+            self._latency = (cfg.transport_latency_s + jitter).tolist()
+            self._latency_next = 0
+        self._host_time_s = self.t_true_s + self._latency[self._latency_next]
+        self._latency_next += 1
         return self.rig.read(self.t_true_s)
 
     def open(self) -> RigReading:
@@ -118,15 +128,16 @@ class SimBackend(Backend):
         """Advance the vessel, the hydraulics and the camera by one tick."""
         dt = self.tick_s
         p1, p2 = self.rig.true_pressures_cmH2O()
-        v0 = self.vessel.volume_m3()
+        v0 = self._volume
         d_before = self._diameters
-        self.vessel.step(dt, 0.5 * (p1 + p2), self.rig.path_flow_m3_s(self._path_resistance()))
-        w = (self.vessel.volume_m3() - v0) / dt
-        self.rig.advance(self.rig.dac(drive_V), valve_on, w, self._path_resistance())
+        self.vessel.step(dt, 0.5 * (p1 + p2), self.rig.path_flow_m3_s(self._r_path))
+        self._update_vessel_cache()
+        w = (self._volume - v0) / dt
+        self.rig.advance(self.rig.dac(drive_V), valve_on, w, self._r_path)
         t0 = self.t_true_s
         self._tick += 1
-        self._diameters = (self.vessel.outer_diameter_um(), self.vessel.inner_diameter_um)
         if self.camera is not None:
+            self._diameters = (self.vessel.outer_diameter_um(), self.vessel.inner_diameter_um)
             self._expose(t0, d_before, self._diameters)
         return self._reading()
 
@@ -156,34 +167,32 @@ class SimBackend(Backend):
         out, self._frame_truth = self._frame_truth, []
         return out
 
-    def truth_row(self) -> np.ndarray:
+    def truth_row(self) -> list[float]:
         """True values at the current tick (``TRUTH_COLUMNS``)."""
         p1, p2 = self.rig.true_pressures_cmH2O()
-        R = self._path_resistance()
-        q = self.rig.path_flow_m3_s(R)
-        s = self.rig.state
+        q = self.rig.path_flow_m3_s(self._r_path)
+        s = self.rig.state.tolist()
         v = self.vessel
-        return np.array(
-            [
-                self.t_true_s,
-                p1,
-                p2,
-                p1 - p2,
-                0.5 * (p1 + p2),
-                m3s_to_ul_min(q),
-                v.inner_diameter_um,
-                v.outer_diameter_um(),
-                v.volume_m3() / M3_PER_UL,
-                wall_shear_stress_dyn_cm2(q, v.inner_diameter_um, v.viscosity_Pa_s),
-                s[X1] / M_PER_MM,
-                s[X2] / M_PER_MM,
-                displaced_volume_m3(self._cfg, s) / M3_PER_UL,
-                (stored_volume_m3(self._cfg, s) + v.volume_m3() - self._volume0) / M3_PER_UL,
-                v.resistance_Pa_s_per_m3() / R,
-                v.contraction_count,
-                float(self.rig.switching),
-            ]
-        )
+        d = v.inner_diameter_um
+        return [
+            self.t_true_s,
+            p1,
+            p2,
+            p1 - p2,
+            0.5 * (p1 + p2),
+            m3s_to_ul_min(q),
+            d,
+            v.outer_diameter_um(),
+            self._volume / M3_PER_UL,
+            wall_shear_stress_dyn_cm2(q, d, v.viscosity_Pa_s),
+            s[X1] / M_PER_MM,
+            s[X2] / M_PER_MM,
+            displaced_volume_m3(self._cfg, s) / M3_PER_UL,
+            (stored_volume_m3(self._cfg, s) + self._volume - self._volume0) / M3_PER_UL,
+            self._r_vessel / self._r_path,
+            v.contraction_count,
+            float(self.rig.switching),
+        ]
 
     def safe_state(self) -> None:
         """The simulated drives go to 0 V and the valve is released at the next advance."""

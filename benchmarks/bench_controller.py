@@ -11,6 +11,7 @@ import sys
 import time
 
 import numpy as np
+
 from elps.acquisition.control import MPCController, design_authors
 from elps.acquisition.model import load_model, reference_model_path
 

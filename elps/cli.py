@@ -60,3 +60,17 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
         print(f"elps-acquire: run {outcome.status}: {outcome.reason}", file=sys.stderr)
     print(result.run_dir)
     return 0 if outcome.status == "completed" else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m elps.cli COMMAND ...`` for the console scripts (``acquire``)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = {"acquire": acquire_main}
+    if not argv or argv[0] not in commands:
+        print(f"usage: python -m elps.cli {{{','.join(commands)}}} ...", file=sys.stderr)
+        return 2
+    return commands[argv[0]](argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -82,7 +82,7 @@ class TableWriter:
     def __init__(self, path: Path, columns: Sequence[Column], description: str = "") -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
-        self._buffer: list[np.ndarray] = []
+        self._buffer: list[Sequence[float]] = []
         self._last_flush = time.monotonic()
         self.rows_written = 0
         write_json_atomic(
@@ -96,19 +96,21 @@ class TableWriter:
         )
         self._file = open(self.path.with_suffix(".bin"), "ab")  # noqa: SIM115 (kept open)
 
-    def append(self, row: Sequence[float] | np.ndarray) -> None:
-        """Append one record (or an (k, n_columns) block of records)."""
-        arr = np.asarray(row, dtype="<f8")
-        if arr.shape[-1] != len(self.columns):
-            raise ValueError(f"{self.path.name}: expected {len(self.columns)} values a row")
-        self._buffer.append(arr.reshape(-1, len(self.columns)))
+    def append(self, row: Sequence[float]) -> None:
+        """Append one record (a sequence of ``len(columns)`` numbers)."""
+        self._buffer.append(row)
         if time.monotonic() - self._last_flush >= FLUSH_INTERVAL_S:
             self.flush()
 
     def flush(self) -> None:
         """Write buffered records to the file and hand them to the OS."""
         if self._buffer:
-            block = np.concatenate(self._buffer)
+            block = np.asarray(self._buffer, dtype="<f8")
+            if block.ndim != 2 or block.shape[1] != len(self.columns):
+                raise ValueError(
+                    f"{self.path.name}: expected records of {len(self.columns)} values, "
+                    f"got an array of shape {block.shape}"
+                )
             self._file.write(block.tobytes())
             self.rows_written += len(block)
             self._buffer.clear()

@@ -12,7 +12,7 @@ codec         what it stores                               error
 ============  ===========================================  ======================================
 ``"HFYU"``    HuffYUV, FFmpeg ``yuv422p`` (limited range)  near-lossless: at most 1 grey level
 ``"FFV1"``    FFV1, native 8-bit gray                      lossless
-``"MJPG"``    Motion JPEG                                  lossy (a few grey levels)
+``"MJPG"``    Motion JPEG                                  lossy: ~2 mean, ~15 max grey levels
 ============  ===========================================  ======================================
 
 Crash behaviour. A segment is closed (FFmpeg writes its index and header counts) when the next
@@ -64,6 +64,8 @@ class VideoWriter:
     ``write`` never blocks: it puts the frame on a bounded queue that one encoder thread drains;
     when the queue is full the frame is dropped and counted in :attr:`dropped_frames`.
     OpenCV releases the GIL while it encodes, so the caller's loop keeps running meanwhile.
+    Close it (or use it as a context manager): an unclosed writer leaves its last segment as a
+    crash would.
 
     Parameters
     ----------

@@ -6,6 +6,7 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg
+
 from elps.acquisition.control import (
     AUTHORS_KALMAN_QN,
     AUTHORS_KALMAN_RN,
@@ -17,7 +18,6 @@ from elps.acquisition.control import (
     kalman_predictor_gain,
 )
 from elps.acquisition.model import StateSpaceModel, load_model, reference_model_path
-
 from elps.errors import InputError
 
 LOOP_TS_S = 1 / 160

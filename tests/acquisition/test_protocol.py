@@ -237,6 +237,11 @@ def test_yaml_syntax_error_names_file_and_line():
     assert_problem(err, 5, "(YAML)", "expected ',' or ']'", "expected valid YAML")
 
 
+def test_characters_yaml_does_not_allow_are_located():
+    err = refused("name: t\nstages:\n  - \x07\n")
+    assert_problem(err, 3, "(YAML)", "special characters are not allowed", "expected printable")
+
+
 def test_unknown_keys_are_refused_everywhere_with_a_suggestion():
     err = refused(
         """\
@@ -383,6 +388,19 @@ def test_waveforms_faster_than_the_safety_limit_or_the_loop():
         "faster than the loop can follow", "expected components <= 3 Hz",
     )
     assert len(at_30.problems) == 2
+
+
+def test_speed_and_pressure_problems_are_reported_together():
+    err = refused(
+        stages_yaml(
+            "  - name: a\n    duration_s: 10\n",
+            "    dP: {type: sines, components: [{amplitude: 1, frequency_hz: 8}]}\n    Pavg: 3\n",
+            "  - {name: b, duration_s: 10, dP: 0, Pavg: 61}\n",
+        )
+    )
+    assert_problem(err, 5, "stages[0].dP.components[0].frequency_hz", "component at 8 Hz")
+    assert_problem(err, 7, "stages[1]", "P1 = Pavg + dP/2 reaches 61 cmH2O")
+    assert_problem(err, 7, "stages[1]", "P2 = Pavg - dP/2 reaches 61 cmH2O")
 
 
 def test_fast_table_is_refused_by_its_spectrum(tmp_path):
