@@ -46,8 +46,12 @@ class Backend(ABC):
         """Release the device."""
 
     def truth_row(self) -> list[float] | None:
-        """Simulated runs: the true values at the last reading (``truth_columns``)."""
+        """Simulated runs: a raw record of the true state at the last reading."""
         return None
+
+    def truth_from_raw(self, raw: np.ndarray) -> np.ndarray:
+        """Simulated runs: ``truth_columns`` from a block of ``truth_row`` records."""
+        return raw
 
     def take_frames(self) -> list[tuple[CameraFrame, float]]:
         """Camera frames captured since the last call, each with its host arrival time (s)."""

@@ -16,12 +16,12 @@ from elps.acquisition.config import RigConfig
 from elps.acquisition.model import StateSpaceModel
 from elps.acquisition.rig import linear_model
 
-# The servo gain stays at the physics sheet's 20 mm/s per V (from the paper's maximum flow):
-# with it free, gain, compliance and resistance trade against each other.
+# The servo gain stays at the physics sheet's 20 mm/s per V (from the paper's maximum flow)
+# and the syringe-side compliance at its configured value: with either free, gain, compliance,
+# inertance and resistance trade against each other and the fit is not unique.
 _FITTED = (
     "servo_time_constant_s",
     "side_compliance_m3_per_Pa",
-    "syringe_compliance_m3_per_Pa",
     "tubing_inertance_Pa_s2_per_m3",
     "tubing_resistance_Pa_s_per_m3",
     "pipette_resistance_Pa_s_per_m3",

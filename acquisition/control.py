@@ -244,21 +244,28 @@ class MovingAverage:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise InputError(f"{name}: expected a positive integer, got {value!r}")
         self._buffer = np.zeros((int(n_samples), int(n_channels)))
+        self._sum = np.zeros(int(n_channels))
         self._count = 0
         self._next = 0
 
     def fill(self, sample: Any) -> None:
         """Set the whole history to ``sample`` (n_channels,)."""
         self._buffer[:] = self._check(sample)
+        self._sum = self._buffer.sum(axis=0)
         self._count = self._buffer.shape[0]
         self._next = 0
 
     def __call__(self, sample: Any) -> np.ndarray:
         """Push ``sample`` (n_channels,) and return the current average (n_channels,)."""
-        self._buffer[self._next] = self._check(sample)
+        sample = self._check(sample)
+        # running sum, recomputed once per lap of the ring so rounding cannot accumulate
+        self._sum += sample - self._buffer[self._next]
+        self._buffer[self._next] = sample
         self._next = (self._next + 1) % self._buffer.shape[0]
+        if self._next == 0:
+            self._sum[:] = self._buffer.sum(axis=0)
         self._count = min(self._count + 1, self._buffer.shape[0])
-        return self._buffer[: self._count].sum(axis=0) / self._count
+        return self._sum / self._count
 
     def _check(self, sample: Any) -> np.ndarray:
         sample = np.asarray(sample, dtype=float)

@@ -44,6 +44,8 @@ logger = logging.getLogger(__name__)
 
 Method = Literal["moesp", "n4sid", "cva"]
 
+import os
+_LSQ = os.environ.get("LSQ", "trf")
 _POOR_FIT_PERCENT = 50.0
 """A free-simulation fit (%) on the estimation data below this draws a warning."""
 
@@ -761,7 +763,7 @@ def _refine(
         def residuals(beta, base=base, dirs=dirs):
             real = base.moved(dirs, beta)
             if real.radius() >= 1.0:
-                return np.full(y.size, np.inf)
+                return np.full(y.size, np.inf if _LSQ == "trf" else 1e150 ** 0.5)
             return (real.innovations(u, y)[1] @ weight).ravel()
 
         def jacobian(beta, base=base, dirs=dirs):
@@ -769,7 +771,7 @@ def _refine(
             return (de @ weight).transpose(0, 2, 1).reshape(y.size, -1)
 
         sol = scipy.optimize.least_squares(
-            residuals, np.zeros(dirs.G.shape[0]), jac=jacobian, method="trf", x_scale="jac",
+            residuals, np.zeros(dirs.G.shape[0]), jac=jacobian, method=_LSQ, x_scale="jac",
             max_nfev=max_nfev,
         )
         cost = 2.0 * sol.cost / u.shape[0]

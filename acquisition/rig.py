@@ -28,7 +28,7 @@ change and the change of its own resistance enter as inputs held over the tick.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,8 +50,7 @@ HSC_COUNTS = 16383
 _NOISE_BLOCK = 4096
 
 
-@dataclass(frozen=True)
-class RigReading:
+class RigReading(NamedTuple):
     """What the device reports at one tick (rig units)."""
 
     device_time_s: float
@@ -193,7 +192,7 @@ class SimRig:
     def dac(self, u_V: np.ndarray) -> np.ndarray:
         """Voltages as the 16-bit bipolar DAC produces them (quantised, clipped to range)."""
         lim, step = self.cfg.dac_range_V, self._dac_step_V
-        return np.array([round(min(lim, max(-lim, u)) / step) * step for u in u_V])
+        return np.rint(np.minimum(np.maximum(u_V, -lim), lim) / step) * step
 
     def commanded_speed_m_s(self, u_V: np.ndarray) -> np.ndarray:
         """Stage speed demand for drive voltages, with optional stiction and cogging."""

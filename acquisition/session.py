@@ -165,7 +165,14 @@ def acquire(
         "vessel_properties": rig.vessel.props.__dict__,
         "camera": protocol.camera.model_dump() if protocol.camera.enabled else None,
     }
-    writer = RunWriter(run_dir, metadata, protocol.source_text, CONTROL_COLUMNS, rig.truth_columns)
+    writer = RunWriter(
+        run_dir,
+        metadata,
+        protocol.source_text,
+        CONTROL_COLUMNS,
+        rig.truth_columns,
+        truth_transform=rig.truth_from_raw,
+    )
     _copy_tables(protocol, run_dir)
     cam = protocol.camera
     video = (

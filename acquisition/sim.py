@@ -15,16 +15,21 @@ from elps.acquisition.backend import Backend
 from elps.acquisition.camera import CameraFrame, SimCamera
 from elps.acquisition.config import CameraConfig, RigConfig, VesselConfig
 from elps.acquisition.rig import (
+    N_STATES,
+    P1,
+    P2,
+    PS1,
+    PS2,
+    VL1,
+    VL2,
     X1,
     X2,
     RigReading,
     SimRig,
-    displaced_volume_m3,
-    stored_volume_m3,
 )
-from elps.acquisition.vessel import SimVessel, draw_vessel, wall_shear_stress_dyn_cm2
+from elps.acquisition.vessel import SimVessel, draw_vessel
 from elps.rundir import Column
-from elps.units import M3_PER_UL, M_PER_MM, m3s_to_ul_min
+from elps.units import DYN_CM2_PER_PA, M3_PER_UL, M_PER_MM, M_PER_UM, PA_PER_CMH2O
 
 # A frame reaches the host after its exposure, sensor readout and USB transfer.
 FRAME_READOUT_S = 0.012
@@ -168,31 +173,58 @@ class SimBackend(Backend):
         return out
 
     def truth_row(self) -> list[float]:
-        """True values at the current tick (``TRUTH_COLUMNS``)."""
-        p1, p2 = self.rig.true_pressures_cmH2O()
-        q = self.rig.path_flow_m3_s(self._r_path)
-        s = self.rig.state.tolist()
+        """The raw simulator state at the current tick; ``truth_from_raw`` turns blocks of
+        these into ``TRUTH_COLUMNS`` (vectorised, off the per-tick path)."""
         v = self.vessel
-        d = v.inner_diameter_um
         return [
             self.t_true_s,
-            p1,
-            p2,
-            p1 - p2,
-            0.5 * (p1 + p2),
-            m3s_to_ul_min(q),
-            d,
-            v.outer_diameter_um(),
-            self._volume / M3_PER_UL,
-            wall_shear_stress_dyn_cm2(q, d, v.viscosity_Pa_s),
-            s[X1] / M_PER_MM,
-            s[X2] / M_PER_MM,
-            displaced_volume_m3(self._cfg, s) / M3_PER_UL,
-            (stored_volume_m3(self._cfg, s) + self._volume - self._volume0) / M3_PER_UL,
-            self._r_vessel / self._r_path,
+            *self.rig.state.tolist(),
+            v.inner_diameter_um,
+            self._volume,
+            self._r_vessel,
+            self._r_path,
             v.contraction_count,
-            float(self.rig.switching),
+            1.0 if self.rig.switching else 0.0,
         ]
+
+    def truth_from_raw(self, raw: np.ndarray) -> np.ndarray:
+        """``TRUTH_COLUMNS`` from an (n, 19) block of ``truth_row`` records."""
+        t, state = raw[:, 0], raw[:, 1 : 1 + N_STATES]
+        d, volume, r_vessel, r_path, count, switching = raw[:, 1 + N_STATES :].T
+        p1, p2 = state[:, P1] / PA_PER_CMH2O, state[:, P2] / PA_PER_CMH2O
+        q = (state[:, P1] - state[:, P2]) / r_path
+        cfg = self._cfg
+        Cs, (C1, C2) = cfg.syringe_compliance_m3_per_Pa, cfg.side_compliance_m3_per_Pa
+        stored = (
+            C1 * state[:, P1]
+            + C2 * state[:, P2]
+            + Cs * (state[:, PS1] + state[:, PS2])
+            + state[:, VL1]
+            + state[:, VL2]
+        )
+        area = cfg.plunger_area_mm2 * M_PER_MM**2
+        mu = self.vessel.viscosity_Pa_s
+        return np.column_stack(
+            [
+                t,
+                p1,
+                p2,
+                p1 - p2,
+                0.5 * (p1 + p2),
+                q / M3_PER_UL * 60.0,
+                d,
+                np.sqrt(d**2 + 4 * self.vessel.props.wall_area_um2 / np.pi),
+                volume / M3_PER_UL,
+                32 * mu * q / (np.pi * (d * M_PER_UM) ** 3) * DYN_CM2_PER_PA,
+                state[:, X1] / M_PER_MM,
+                state[:, X2] / M_PER_MM,
+                area * (state[:, X1] + state[:, X2]) / M3_PER_UL,
+                (stored + volume - self._volume0) / M3_PER_UL,
+                r_vessel / r_path,
+                count,
+                switching,
+            ]
+        )
 
     def safe_state(self) -> None:
         """The simulated drives go to 0 V and the valve is released at the next advance."""

@@ -17,13 +17,13 @@ class ValveLogic:
         self.toggle_mm = toggle_mm
         self.on = False
         self._armed = [True, True]  # both stages start at zero
-        self._sign = [0.0, 0.0]
+        self._sign = [0, 0]
 
     def update(self, x1_mm: float, x2_mm: float) -> bool:
         """Apply the rule to this tick's positions (mm); returns True if the valve toggled."""
         toggled = False
         for i, x in enumerate((x1_mm, x2_mm)):
-            s = float(np.sign(x))
+            s = (x > 0) - (x < 0)
             if s == 0 or (self._sign[i] != 0 and s != self._sign[i]):
                 self._armed[i] = True
             if s != 0:

@@ -1,9 +1,9 @@
 """Speed of the simulated camera and the video store at 640x480 (default CameraConfig).
 
-Prints: render time per frame (median, p99), and per codec: encode rate through the threaded
-VideoWriter (all frames queued at once; first write to the end of close()), the caller's time
-per write() when frames come one at a time as in the control loop (median and p99), decode
-rate, bytes per frame and the round-trip max error.
+Prints: render time per frame (wall-clock median and p99, CPU median), and per codec: encode
+rate through the threaded VideoWriter (all frames queued at once; first write to the end of
+close()), the caller's time per write() when frames come one at a time as in the control loop
+(median and p99), decode rate, bytes per frame and the round-trip max error.
 
 Run: python benchmarks/bench_camera.py [--frames N]
 """
@@ -22,18 +22,25 @@ from elps.acquisition.config import CameraConfig
 from elps.video import CODECS, VideoWriter, load_frames
 
 
-def bench_render(config: CameraConfig, n_frames: int) -> tuple[float, float, np.ndarray]:
+def bench_render(config: CameraConfig, n_frames: int) -> tuple[dict[str, float], np.ndarray]:
+    """Wall-clock median and p99, and the median CPU time of this thread, ms per frame."""
     rng = np.random.default_rng(0)
     render_frame(700.0, 620.0, config=config, rng=rng)  # builds the cached static arrays
-    times = np.empty(n_frames)
+    wall = np.empty(n_frames)
+    cpu = np.empty(n_frames)
     frames = np.empty((n_frames, config.height_px, config.width_px), np.uint8)
     for i in range(n_frames):
         t_s = i / config.fps
         outer_um = 700.0 + 60.0 * np.sin(2 * np.pi * t_s / 10.0)
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         frames[i] = render_frame(outer_um, outer_um - 80.0, config=config, rng=rng, t_s=t_s)
-        times[i] = time.perf_counter() - start
-    return float(np.median(times) * 1e3), float(np.percentile(times, 99) * 1e3), frames
+        wall[i], cpu[i] = time.perf_counter() - start, time.thread_time() - start_cpu
+    stats = {
+        "median": float(np.median(wall) * 1e3),
+        "p99": float(np.percentile(wall, 99) * 1e3),
+        "cpu_median": float(np.median(cpu) * 1e3),
+    }
+    return stats, frames
 
 
 def bench_paced_write(codec: str, frames: np.ndarray, fps: float) -> tuple[float, float]:
@@ -80,9 +87,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=600)
     args = parser.parse_args()
     config = CameraConfig()
-    median_ms, p99_ms, frames = bench_render(config, args.frames)
-    print(f"render_frame {config.width_px}x{config.height_px}, {args.frames} frames")
-    print(f"  median {median_ms:.2f} ms/frame, p99 {p99_ms:.2f} ms/frame")
+    render, frames = bench_render(config, args.frames)
+    print(f"render_frame {config.width_px}x{config.height_px}, {args.frames} frames (ms/frame)")
+    print(
+        f"  wall median {render['median']:.2f}, p99 {render['p99']:.2f};"
+        f" CPU median {render['cpu_median']:.2f}"
+    )
     print()
     header = ("codec", "encode fps", "write us", "p99 us", "decode fps", "kB/frame", "max err")
     print("{:<6} {:>10} {:>9} {:>8} {:>10} {:>9} {:>8}".format(*header))

@@ -27,7 +27,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -77,11 +77,22 @@ def _json_default(obj: Any) -> Any:
 
 class TableWriter:
     """Append-only float64 table (``NAME.bin`` + ``NAME.json``), buffered in memory and
-    flushed to the file at least every ``FLUSH_INTERVAL_S`` of wall time."""
+    flushed to the file at least every ``FLUSH_INTERVAL_S`` of wall time.
 
-    def __init__(self, path: Path, columns: Sequence[Column], description: str = "") -> None:
+    ``transform``, when given, maps the (n, k) block of buffered records to the (n, columns)
+    block that is written, so that derived columns are computed in bulk, not per record.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        columns: Sequence[Column],
+        description: str = "",
+        transform: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
+        self._transform = transform
         self._buffer: list[Sequence[float]] = []
         self._last_flush = time.monotonic()
         self.rows_written = 0
@@ -106,6 +117,8 @@ class TableWriter:
         """Write buffered records to the file and hand them to the OS."""
         if self._buffer:
             block = np.asarray(self._buffer, dtype="<f8")
+            if self._transform is not None:
+                block = np.asarray(self._transform(block), dtype="<f8")
             if block.ndim != 2 or block.shape[1] != len(self.columns):
                 raise ValueError(
                     f"{self.path.name}: expected records of {len(self.columns)} values, "
@@ -214,6 +227,7 @@ class RunWriter:
         protocol_text: str,
         control_columns: Sequence[Column],
         truth_columns: Sequence[Column] = (),
+        truth_transform: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.run_dir = Path(run_dir)
         if (self.run_dir / "metadata.json").exists():
@@ -229,7 +243,12 @@ class RunWriter:
         self.events = EventLog(self.run_dir / "events.jsonl")
         self.control = TableWriter(self.run_dir / "control", control_columns, "control stream")
         self.truth = (
-            TableWriter(self.run_dir / "truth", truth_columns, "simulator ground truth per tick")
+            TableWriter(
+                self.run_dir / "truth",
+                truth_columns,
+                "simulator ground truth per tick",
+                transform=truth_transform,
+            )
             if truth_columns
             else None
         )

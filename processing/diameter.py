@@ -110,7 +110,10 @@ class TrackerSettings:
     band_px: int = 8
     edge_sigma_px: float = 1.5
     edge_fraction: float = 0.5
-    search_fraction: float = 0.25
+    search_fraction: float = 0.05
+    min_search_px: float = 6.0
+    coarse_tolerance_fraction: float = 0.02
+    min_diameter_px: float = 20.0
     inner_level_fraction: float = 0.3
     inner_refine_px: int = 3
     min_wall_px: float = 3.0
@@ -127,6 +130,8 @@ class TrackerSettings:
             "band_px",
             "edge_sigma_px",
             "search_fraction",
+            "coarse_tolerance_fraction",
+            "min_diameter_px",
             "inner_refine_px",
             "outlier_mad",
             "min_spread_px",
@@ -357,13 +362,6 @@ def _peak_near(strength: np.ndarray, centre: np.ndarray, radius: int) -> np.ndar
     return np.where(centre >= 0, _parabolic(strength, best), np.nan)
 
 
-def _rows_median(values: np.ndarray) -> np.ndarray:
-    """Median over axis 1 of a small (n, L) array without NaN."""
-    ordered = np.sort(values, axis=1)
-    k = values.shape[1]
-    return 0.5 * (ordered[:, (k - 1) // 2] + ordered[:, k // 2])
-
-
 def _nanmedian_rows(values: np.ndarray) -> np.ndarray:
     """Median of each row of a 2-D array, ignoring NaN (NaN for an all-NaN row); much faster
     than ``np.nanmedian`` on many short rows."""
@@ -375,31 +373,79 @@ def _nanmedian_rows(values: np.ndarray) -> np.ndarray:
     return np.where(count > 0, mid, np.nan)
 
 
+def _line_fit(values: np.ndarray, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Siegel's repeated-median straight line through each row of ``values`` (n, L), NaN =
+    missing, against ``position`` (L,): slope = median over i of the median over j of the
+    pairwise slopes; intercept (at the mean position) = median of the levelled values. It
+    withstands up to half of the lines being wrong. Returns (slope (n,), intercept (n,))."""
+    n, n_lines = values.shape
+    y = position - position.mean()
+    slope = np.zeros(n)
+    if n_lines > 1:
+        dy = y[None, :] - y[:, None]
+        np.fill_diagonal(dy, np.nan)
+        with np.errstate(invalid="ignore"):
+            pairwise = (values[:, None, :] - values[:, :, None]) / dy
+        per_line = _nanmedian_rows(pairwise.reshape(n * n_lines, n_lines)).reshape(n, n_lines)
+        slope = np.nan_to_num(_nanmedian_rows(per_line))
+    return slope, _nanmedian_rows(values - slope[:, None] * y)
+
+
 def _robust_trend(
     values: np.ndarray, position: np.ndarray, k_mad: float, floor: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Robust straight-line combination of per-line values along the vessel.
 
     ``values`` (n, L), NaN = missing, measured at ``position`` (L,) along the axis. Per row, a
-    Theil-Sen line (median pairwise slope, median intercept) allows for a tapering vessel;
-    values further than ``k_mad`` robust sigmas (1.4826 MAD of the residuals, at least
-    ``floor``) from it are outliers. Returns (inlier mask (n, L), mean of the inliers moved
-    along the line to the mean position, residual sigma, inlier count).
+    repeated-median line (:func:`_line_fit`) allows for a tapering vessel; values further
+    than ``k_mad`` robust sigmas (1.4826 MAD of the residuals, at least ``floor``) from it are
+    outliers. Returns (inlier mask (n, L), mean of the inliers moved along the line to the
+    mean position, residual sigma, inlier count).
     """
-    y = position - position.mean()
-    i, j = np.triu_indices(y.size, 1)
-    slope = np.zeros(values.shape[0])
-    if i.size:
-        slope = np.nan_to_num(_nanmedian_rows((values[:, j] - values[:, i]) / (y[j] - y[i])))
-    levelled = values - slope[:, None] * y
+    slope, intercept = _line_fit(values, position)
+    levelled = values - slope[:, None] * (position - position.mean())
     with np.errstate(invalid="ignore"):
-        residual = np.abs(levelled - _nanmedian_rows(levelled)[:, None])
+        residual = np.abs(levelled - intercept[:, None])
         spread = np.maximum(_MAD_TO_SIGMA * _nanmedian_rows(residual), floor)
         inlier = residual <= k_mad * spread[:, None]
     count = inlier.sum(axis=1)
     with np.errstate(all="ignore"):
         mean = np.where(inlier, levelled, 0).sum(axis=1) / count
     return inlier, np.where(count > 0, mean, np.nan), spread, count
+
+
+def _coarse_vessel(
+    grad: np.ndarray, position: np.ndarray, min_diameter_px: float, tolerance_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse outer edges on each line of (n, L, X) derivative profiles at ``position`` (L,).
+
+    Per line (on every other sample, for speed), the strongest falling edge at least
+    ``min_diameter_px`` left of the strongest rising edge (the pair with the largest rise
+    minus fall). For each of the two edges, the lines that agree with the most other lines
+    (within ``tolerance_px``) are the vessel's: lines crossing a pin or a bubble disagree
+    with them and, lying at other places on each line, with each other. A least-squares line
+    through those lines' edges along the axis (tilt, taper) gives every line's coarse edge.
+    Returns (low, high) (n, L) sample positions.
+    """
+    sub = np.ascontiguousarray(grad[..., ::2])
+    gap = max(1, int(np.ceil(min_diameter_px / 2)))
+    best_fall = np.minimum.accumulate(sub, axis=-1)
+    rise = np.argmax(sub[..., gap:] - best_fall[..., :-gap], axis=-1) + gap
+    before = np.arange(sub.shape[-1]) <= (rise - gap)[..., None]
+    fall = np.argmin(np.where(before, sub, np.inf), axis=-1)
+    out = []
+    for edge in (2.0 * fall, 2.0 * rise):
+        agree = np.abs(edge[:, :, None] - edge[:, None, :]) <= tolerance_px
+        best = np.argmax(agree.sum(axis=-1), axis=-1)
+        member = np.take_along_axis(agree, best[:, None, None], axis=1)[:, 0].astype(np.float64)
+        count = member.sum(axis=1, keepdims=True)
+        y = position - (member * position).sum(axis=1, keepdims=True) / count
+        sxx = (member * y**2).sum(axis=1, keepdims=True)
+        mean = (member * edge).sum(axis=1, keepdims=True) / count
+        with np.errstate(invalid="ignore", divide="ignore"):
+            slope = (member * y * (edge - mean)).sum(axis=1, keepdims=True) / sxx
+        out.append(mean + np.where(sxx > 0, slope, 0.0) * y)
+    return out[0], out[1]
 
 
 def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> LineEdges:
@@ -413,33 +459,43 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     n, n_lines, width = profiles.shape
     grad = _gaussian(profiles, s.edge_sigma_px, order=1)
 
-    # Step 2, coarse vessel, on every other line and sample (for speed).
-    sub = np.ascontiguousarray(grad[:, ::2, ::2])
-    best_fall = np.minimum.accumulate(sub, axis=-1)
-    rise = np.argmax(sub[..., 1:] - best_fall[..., :-1], axis=-1) + 1
-    fall = np.argmin(np.where(np.arange(sub.shape[-1]) < rise[..., None], sub, np.inf), axis=-1)
-    coarse_low = 2 * _rows_median(fall).astype(np.intp)
-    coarse_high = 2 * _rows_median(rise).astype(np.intp)
-    reach = np.maximum(np.ceil(s.search_fraction * (coarse_high - coarse_low)), 3).astype(np.intp)
-    window_low = np.maximum(coarse_low - reach, 0)
-    window_high = np.minimum(coarse_high + reach, width - 1)
-    centre = (coarse_low + coarse_high) // 2
+    # Step 2, coarse vessel.
+    line_pos = geometry.line_center_px
+    coarse_low, coarse_high = _coarse_vessel(
+        grad, line_pos, s.min_diameter_px, s.coarse_tolerance_fraction * width
+    )
+    reach = np.maximum(s.search_fraction * (coarse_high - coarse_low), s.min_search_px)
+    window_low = np.clip(np.floor(coarse_low - reach), 0, width - 1).astype(np.intp)
+    window_high = np.clip(np.ceil(coarse_high + reach), 0, width - 1).astype(np.intp)
+    centre = np.clip(np.round(0.5 * (coarse_low + coarse_high)), 0, width - 1).astype(np.intp)
 
     # Step 3, outer edges. Low wall: samples [a0, a1), u = x - a0; high wall: samples
-    # [b0, b1), u = b1 - 1 - x.
+    # [b0, b1), u = b1 - 1 - x. Lines whose edge strays from the repeated-median line of
+    # the edges along the axis are searched again, for the strongest extremum near the line.
     a0, a1 = int(window_low.min()), int(centre.max()) + 1
     b0, b1 = int(centre.min()), int(window_high.max()) + 1
     falling = (-grad[..., a0:a1], np.flip(grad[..., b0:b1], -1))
-    (u_low, edge_low), (u_high, edge_high) = (
-        _outermost_peak(strength, lo[:, None], hi[:, None], s.edge_fraction)
-        for strength, lo, hi in (
-            (falling[0], window_low - a0, centre - a0),
-            (falling[1], b1 - 1 - window_high, b1 - 1 - centre),
-        )
-    )
-    outer_low = a0 + u_low
-    outer_high = b1 - 1 - u_high
-    line_pos = geometry.line_center_px
+    outer_u, outer_edge = [], []
+    for strength, lo, hi in (
+        (falling[0], window_low - a0, centre - a0),
+        (falling[1], b1 - 1 - window_high, b1 - 1 - centre),
+    ):
+        u, edge = _outermost_peak(strength, lo, hi, s.edge_fraction)
+        slope, intercept = _line_fit(u, line_pos)
+        predicted = intercept[:, None] + slope[:, None] * (line_pos - line_pos.mean())
+        with np.errstate(invalid="ignore"):
+            residual = np.abs(u - predicted)
+            sigma = np.maximum(_MAD_TO_SIGMA * _nanmedian_rows(residual), s.min_spread_px)
+            stray = ~(residual <= s.outlier_mad * sigma[:, None]) & np.isfinite(predicted)
+        radius = np.ceil(np.maximum(s.outlier_mad * sigma, 2 * s.edge_sigma_px))[:, None]
+        near = np.where(stray, np.round(predicted), -radius - 2)
+        u2, edge2 = _outermost_peak(strength, near - radius, near + radius + 1, 1.0)
+        outer_u.append(np.where(stray, u2, u))
+        outer_edge.append(np.where(stray, edge2, edge))
+    outer_low = a0 + outer_u[0]
+    outer_high = b1 - 1 - outer_u[1]
+    edge_low, edge_high = outer_edge
+    u_low, u_high = outer_u
     outer_in, outer_w, outer_spread, n_outer = _robust_trend(
         outer_high - outer_low, line_pos, s.outlier_mad, s.min_spread_px
     )
@@ -547,9 +603,13 @@ def _finish(per_frame: pd.DataFrame, um_per_px: float, s: TrackerSettings) -> pd
     jump = _jumps(outer, s.jump_mad) | _jumps(inner, s.jump_mad)
     if s.jumps == "reject":
         outer, inner = np.where(jump, np.nan, outer), np.where(jump, np.nan, inner)
-        confidence, inner_confidence = (np.where(jump, 0.0, c) for c in (confidence, inner_confidence))
+        confidence, inner_confidence = (
+            np.where(jump, 0.0, c) for c in (confidence, inner_confidence)
+        )
     else:
-        confidence, inner_confidence = (np.where(jump, 0.5 * c, c) for c in (confidence, inner_confidence))
+        confidence, inner_confidence = (
+            np.where(jump, 0.5 * c, c) for c in (confidence, inner_confidence)
+        )
     if s.smooth_frames > 1:
         outer, inner = (
             pd.Series(v).rolling(s.smooth_frames, center=True, min_periods=1).median().to_numpy()
@@ -633,7 +693,9 @@ def track_frames(
     :data:`COLUMNS_UNITS`; their units are in ``attrs["units"]``.
     """
     um_per_px = _check_scale(um_per_px)
-    return _finish(detect_edges(frames, axis, roi, n_lines, settings).per_frame, um_per_px, settings)
+    return _finish(
+        detect_edges(frames, axis, roi, n_lines, settings).per_frame, um_per_px, settings
+    )
 
 
 def track_chunks(
@@ -656,7 +718,9 @@ def track_chunks(
             geometry = _geometry(chunk[0], axis, roi, n_lines, settings)
             shape = chunk.shape[1:]
         elif chunk.shape[1:] != shape:
-            raise InputError(f"frames: expected every frame of shape {shape}, got {chunk.shape[1:]}")
+            raise InputError(
+                f"frames: expected every frame of shape {shape}, got {chunk.shape[1:]}"
+            )
         tables.append(_measure(chunk, geometry, settings).per_frame)
     if not tables:
         raise InputError("frames: expected at least one frame, the stream held none")

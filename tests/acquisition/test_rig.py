@@ -122,3 +122,34 @@ def test_stiction_stalls_small_commands():
     np.testing.assert_array_equal(
         rig.commanded_speed_m_s(np.array([0.02, 0.05])), [0.0, 0.05 * 20e-3]
     )
+
+
+def test_shipped_defaults_are_the_calibration_fit(reference):
+    """fit_rig on the authors' model lands on the defaults (pipettes share with the vessel)."""
+    from elps.acquisition.calibration import fit_rig
+
+    fitted, default = fit_rig(reference), RigConfig()
+    for name in (
+        "servo_time_constant_s",
+        "tubing_inertance_Pa_s2_per_m3",
+        "tubing_resistance_Pa_s_per_m3",
+    ):
+        assert getattr(fitted, name) == pytest.approx(getattr(default, name), rel=0.01), name
+    np.testing.assert_allclose(
+        fitted.side_compliance_m3_per_Pa, default.side_compliance_m3_per_Pa, rtol=0.01
+    )
+    vessel = poiseuille_resistance(VesselConfig().passive_diameter_um * 0.92, 5, 0.69e-3)
+    assert 2 * fitted.pipette_resistance_Pa_s_per_m3 == pytest.approx(
+        2 * default.pipette_resistance_Pa_s_per_m3 + vessel, rel=0.01
+    )
+
+
+def test_sensor_reading_is_the_firmware_conversion_of_quantised_counts():
+    cfg = RigConfig(sensor_noise_counts=0.0)
+    rig = SimRig(cfg, 1 / 160, 0.0, np.random.default_rng(0))
+    rig.state[8], rig.state[9] = 3.1 * 98.0665, -1.7 * 98.0665  # P1, P2 in Pa
+    r = rig.read(0.0)
+    np.testing.assert_array_equal([r.p1_counts, r.p2_counts], hsc_counts(np.array([3.1, -1.7])))
+    np.testing.assert_allclose(
+        [r.p1_cmH2O, r.p2_cmH2O], hsc_pressure(np.array([r.p1_counts, r.p2_counts])), atol=1e-12
+    )
