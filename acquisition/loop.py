@@ -219,7 +219,7 @@ def run_protocol(
             reading = backend.step(valve.drive_voltages(u), valve.on)
             if video is not None:
                 for frame, t_host in backend.take_frames():
-                    if video.write(frame.image) is not None:
+                    if video.write(frame.image, wait=not realtime) is not None:
                         frames_table.append(
                             (frame.frame_index, frame.camera_time_s, t_host, n_video)
                         )
@@ -264,7 +264,7 @@ def run_protocol(
         dropped = 0
         if video is not None:
             video.close()
-            dropped = getattr(video, "dropped", 0)
+            dropped = video.dropped_frames
         outcome = RunOutcome(
             status,
             reason,

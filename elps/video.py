@@ -136,9 +136,11 @@ class VideoWriter:
         """Frames handed to the encoder so far (the rest of the accepted ones are queued)."""
         return self._encoded
 
-    def write(self, frame: np.ndarray) -> int | None:
+    def write(self, frame: np.ndarray, wait: bool = False) -> int | None:
         """Queue one ``(height, width)`` uint8 frame; return its video index, or None if dropped.
 
+        With ``wait`` the call waits for room in the queue instead of dropping the frame: for
+        a simulation that is not paced to the wall clock, where waiting costs only speed.
         The frame is copied, so the caller may reuse its buffer. Raises InputError for a frame
         of the wrong shape or dtype and RigFault if the encoder thread has failed.
         """
@@ -153,7 +155,18 @@ class VideoWriter:
                 f"got {frame.shape} {frame.dtype}"
             )
         try:
-            self._queue.put_nowait(frame.copy())
+            if wait:
+                while True:
+                    try:
+                        self._queue.put(frame.copy(), timeout=1.0)
+                        break
+                    except queue.Full:
+                        if not self._thread.is_alive():
+                            raise RigFault(f"video writer for {self.directory} stopped") from (
+                                self._error
+                            )
+            else:
+                self._queue.put_nowait(frame.copy())
         except queue.Full:
             self._dropped += 1
             return None

@@ -481,17 +481,8 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         (falling[1], b1 - 1 - window_high, b1 - 1 - centre),
     ):
         u, edge = _outermost_peak(strength, lo, hi, s.edge_fraction)
-        slope, intercept = _line_fit(u, line_pos)
-        predicted = intercept[:, None] + slope[:, None] * (line_pos - line_pos.mean())
-        with np.errstate(invalid="ignore"):
-            residual = np.abs(u - predicted)
-            sigma = np.maximum(_MAD_TO_SIGMA * _nanmedian_rows(residual), s.min_spread_px)
-            stray = ~(residual <= s.outlier_mad * sigma[:, None]) & np.isfinite(predicted)
-        radius = np.ceil(np.maximum(s.outlier_mad * sigma, 2 * s.edge_sigma_px))[:, None]
-        near = np.where(stray, np.round(predicted), -radius - 2)
-        u2, edge2 = _outermost_peak(strength, near - radius, near + radius + 1, 1.0)
-        outer_u.append(np.where(stray, u2, u))
-        outer_edge.append(np.where(stray, edge2, edge))
+        outer_u.append(u)
+        outer_edge.append(edge)
     outer_low = a0 + outer_u[0]
     outer_high = b1 - 1 - outer_u[1]
     edge_low, edge_high = outer_edge

@@ -202,3 +202,14 @@ def test_missing_segment_is_reported(tmp_path):
     shutil.move(segment_path(tmp_path, 1), tmp_path / "elsewhere.avi")
     with pytest.raises(InputError, match="segments missing"):
         count_frames(tmp_path)
+
+
+def test_waiting_write_never_drops(tmp_path):
+    """The unpaced simulator waits for the encoder instead of losing frames."""
+    from elps.video import VideoWriter, count_frames
+
+    frame = np.full((48, 64), 100, np.uint8)
+    with VideoWriter(tmp_path / "cam", 30, 64, 48, queue_frames=1) as writer:
+        indices = [writer.write(frame, wait=True) for _ in range(40)]
+    assert indices == list(range(40)) and writer.dropped_frames == 0
+    assert count_frames(tmp_path / "cam") == 40
