@@ -290,15 +290,25 @@ def scan_geometry(
 
 
 def _band_profiles(frames: np.ndarray, geometry: ScanGeometry) -> np.ndarray:
-    """(n, L, X) float32: each band's mean along the axis, X across the vessel (ROI only)."""
+    """(n, L, X) float32: each band's mean along the axis, X across the vessel (ROI only).
+
+    A horizontal vessel's frames are first transposed frame by frame (cv2.transpose), so
+    that the bands are rows in both cases: summing short rows of a strided last axis is
+    several times slower in numpy.
+    """
     b = geometry.band_px
     c0, c1 = geometry.cross_start_px, geometry.cross_stop_px
+    first = int(geometry.line_start_px.min())
+    last = int(geometry.line_start_px.max()) + b
+    if geometry.axis == "vertical":
+        rows = frames[:, first:last, c0:c1]
+    else:
+        rows = np.empty((frames.shape[0], last - first, c1 - c0), np.uint8)
+        for k, frame in enumerate(frames):
+            cv2.transpose(frame[c0:c1, first:last], dst=rows[k])
     out = np.empty((frames.shape[0], geometry.line_start_px.size, c1 - c0), np.float32)
-    for i, start in enumerate(geometry.line_start_px):
-        if geometry.axis == "vertical":
-            band = frames[:, start : start + b, c0:c1].sum(axis=1, dtype=np.uint16)
-        else:
-            band = frames[:, c0:c1, start : start + b].sum(axis=2, dtype=np.uint16)
+    for i, start in enumerate(geometry.line_start_px - first):
+        band = rows[:, start : start + b].sum(axis=1, dtype=np.uint16)
         np.multiply(band, np.float32(1.0 / b), out=out[:, i], casting="unsafe")
     return out
 
@@ -465,22 +475,25 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         grad, line_pos, s.min_diameter_px, s.coarse_tolerance_fraction * width
     )
     reach = np.maximum(s.search_fraction * (coarse_high - coarse_low), s.min_search_px)
-    window_low = np.clip(np.floor(coarse_low - reach), 0, width - 1).astype(np.intp)
-    window_high = np.clip(np.ceil(coarse_high + reach), 0, width - 1).astype(np.intp)
-    centre = np.clip(np.round(0.5 * (coarse_low + coarse_high)), 0, width - 1).astype(np.intp)
+    centre = np.clip(np.round(0.5 * (coarse_low + coarse_high)), 0, width - 1)
+    low_window = (np.floor(coarse_low - reach), np.minimum(np.ceil(coarse_low + reach), centre))
+    high_window = (np.maximum(np.floor(coarse_high - reach), centre), np.ceil(coarse_high + reach))
+    low_window, high_window = (
+        np.clip(w, 0, width - 1).astype(np.intp) for w in (low_window, high_window)
+    )
+    centre = centre.astype(np.intp)
 
-    # Step 3, outer edges. Low wall: samples [a0, a1), u = x - a0; high wall: samples
-    # [b0, b1), u = b1 - 1 - x. Lines whose edge strays from the repeated-median line of
-    # the edges along the axis are searched again, for the strongest extremum near the line.
-    a0, a1 = int(window_low.min()), int(centre.max()) + 1
-    b0, b1 = int(centre.min()), int(window_high.max()) + 1
+    # Step 3, outer edges, in each line's window. Low wall: samples [a0, a1), u = x - a0;
+    # high wall: samples [b0, b1), u = b1 - 1 - x (these crops reach the centre, for step 4).
+    a0, a1 = int(low_window[0].min()), int(centre.max()) + 1
+    b0, b1 = int(centre.min()), int(high_window[1].max()) + 1
     falling = (-grad[..., a0:a1], np.flip(grad[..., b0:b1], -1))
     outer_u, outer_edge = [], []
     for strength, lo, hi in (
-        (falling[0], window_low - a0, centre - a0),
-        (falling[1], b1 - 1 - window_high, b1 - 1 - centre),
+        (falling[0], low_window[0] - a0, low_window[1] - a0 + 1),
+        (falling[1], b1 - 1 - high_window[1], b1 - 1 - high_window[0] + 1),
     ):
-        u, edge = _outermost_peak(strength, lo, hi, s.edge_fraction)
+        u, edge = _outermost_peak(strength[..., : int(hi.max()) + 1], lo, hi, s.edge_fraction)
         outer_u.append(u)
         outer_edge.append(edge)
     outer_low = a0 + outer_u[0]

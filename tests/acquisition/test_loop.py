@@ -6,11 +6,13 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 from conftest import small_protocol
 
 import elps
 from elps.acquisition.config import SafetyConfig
 from elps.acquisition.loop import FLAG_INTERLOCK, check_interlocks
+from elps.acquisition.protocol import sample_protocol_path
 from elps.acquisition.session import acquire
 from elps.acquisition.valve import ValveLogic
 
@@ -19,20 +21,22 @@ def events(run_dir):
     return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
 
 
-def test_tracks_varying_dP_and_Pavg_within_a_tenth_of_a_cmH2O(write_protocol, tmp_path):
-    """Fig. 4-style waveforms: RMS tracking error of the true pressures <= 0.1 cmH2O."""
-    sines = {"type": "sines", "offset": 1.5, "components": [{"amplitude": 1, "frequency_hz": 0.2}]}
-    pavg = {"type": "sines", "offset": 3, "components": [{"amplitude": 1, "frequency_hz": 0.1}]}
-    path = write_protocol(
-        small_protocol({"name": "both", "duration_s": 30, "dP": sines, "Pavg": pavg})
-    )
-    run = acquire(path, tmp_path / "run", progress=False)
+def test_fig4_protocol_is_tracked_within_a_tenth_of_a_cmH2O(write_protocol, tmp_path):
+    """The shipped fig4 triad: RMS error of the true pressures <= 0.1 cmH2O, valve
+    transients (0.5 s after each toggle) excluded, on both outputs and in every stage."""
+    data = yaml.safe_load(sample_protocol_path("fig4_triad").read_text())
+    data["camera"] = {"enabled": False}
+    run = acquire(write_protocol(data), tmp_path / "run", progress=False)
     assert run.outcome.status == "completed"
     ds = elps.open_run(run.run_dir)
-    settled = ds.time > 1.0
-    for y in ("dP", "Pavg"):
-        err = (ds[f"true_{y}"] - ds[f"{y}_ref"]).where(settled, drop=True)
-        assert float(np.sqrt((err**2).mean())) < 0.1, y
+    quiet = ds.time.values > 1.0
+    for k in np.flatnonzero(np.diff(ds.valve.values) != 0):
+        quiet[k : k + 80] = False
+    for stage in range(3):
+        mask = quiet & (ds.stage.values == stage)
+        for y in ("dP", "Pavg"):
+            err = (ds[f"true_{y}"] - ds[f"{y}_ref"]).values[mask]
+            assert np.sqrt(np.mean(err**2)) < 0.1, (stage, y)
 
 
 def test_valve_toggles_at_15_mm_and_swaps_the_drives(write_protocol, tmp_path):
