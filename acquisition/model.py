@@ -20,6 +20,7 @@ import numpy as np
 import scipy.linalg
 
 from elps.errors import InputError
+from elps.files import read_json
 
 _MATRIX_KEYS = ("G", "H", "C", "D")
 
@@ -172,12 +173,7 @@ def zoh(A: np.ndarray, B: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray
 def load_model(path: str | Path) -> StateSpaceModel:
     """Read a model from JSON in the reference layout (``Ts_s``, ``G``, ``H``, ``C``, ``D``)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: model file not found") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    data = read_json(path, "model file")
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a JSON object with keys Ts_s, G, H, C")
     missing = [k for k in ("Ts_s", "G", "H", "C") if k not in data]

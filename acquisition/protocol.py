@@ -56,6 +56,7 @@ from elps.acquisition.waveforms import (
     Waveform,
 )
 from elps.errors import InputError
+from elps.files import read_text
 from elps.units import CMH2O_PER_PSI
 
 logger = logging.getLogger(__name__)
@@ -260,12 +261,7 @@ class ProtocolError(InputError):
 def load_protocol(path: str | Path) -> Protocol:
     """Read and check a protocol file; table files are found relative to it."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{path}: protocol file not found; expected a YAML file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read the protocol ({exc})") from None
+    text = read_text(path, "protocol file", "a YAML file")
     return parse_protocol(text, source=str(path), base_dir=path.parent)
 
 

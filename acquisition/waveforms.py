@@ -51,6 +51,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from elps.errors import InputError
+from elps.files import read_text
 
 logger = logging.getLogger(__name__)
 
@@ -300,12 +301,7 @@ def read_table_csv(
     a finite number, or the time is not strictly increasing.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(f"{path}: table file not found; expected a CSV file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read the table ({exc}); expected a CSV file") from None
+    text = read_text(path, "table file", "a CSV file", encoding="utf-8-sig")
     rows = [
         (line_no, row)
         for line_no, row in enumerate(csv.reader(text.splitlines()), start=1)

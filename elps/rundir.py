@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from elps.errors import InputError
+from elps.files import read_json
 
 log = logging.getLogger(__name__)
 
@@ -162,12 +163,7 @@ def read_table(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
     """
     path = Path(path)
     meta_path, bin_path = path.with_suffix(".json"), path.with_suffix(".bin")
-    try:
-        schema = json.loads(meta_path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{meta_path}: table schema missing") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{meta_path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    schema = read_json(meta_path, "table schema")
     names = [c["name"] for c in schema["columns"]]
     raw = np.fromfile(bin_path, dtype="<u1") if bin_path.exists() else np.zeros(0, "<u1")
     n_rec = raw.size // (8 * len(names))
@@ -205,12 +201,9 @@ def read_events(path: str | Path) -> list[dict[str, Any]]:
 def read_metadata(run_dir: str | Path) -> dict[str, Any]:
     """Read ``metadata.json`` of a run directory."""
     path = Path(run_dir) / "metadata.json"
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{run_dir}: not a run directory (no metadata.json)") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    if not path.exists():
+        raise InputError(f"{run_dir}: not a run directory (no metadata.json)")
+    return read_json(path, "run metadata")
 
 
 class RunWriter:

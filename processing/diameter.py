@@ -292,24 +292,23 @@ def scan_geometry(
 def _band_profiles(frames: np.ndarray, geometry: ScanGeometry) -> np.ndarray:
     """(n, L, X) float32: each band's mean along the axis, X across the vessel (ROI only).
 
-    A horizontal vessel's frames are first transposed frame by frame (cv2.transpose), so
-    that the bands are rows in both cases: summing short rows of a strided last axis is
-    several times slower in numpy.
+    For a horizontal vessel each band is transposed (cv2.transpose) so that it is summed
+    over rows as for a vertical one: numpy sums short strided rows several times slower.
     """
     b = geometry.band_px
     c0, c1 = geometry.cross_start_px, geometry.cross_stop_px
-    first = int(geometry.line_start_px.min())
-    last = int(geometry.line_start_px.max()) + b
+    n, n_lines = frames.shape[0], geometry.line_start_px.size
     if geometry.axis == "vertical":
-        rows = frames[:, first:last, c0:c1]
+        bands = np.stack(
+            [frames[:, start : start + b, c0:c1] for start in geometry.line_start_px], axis=1
+        )
     else:
-        rows = np.empty((frames.shape[0], last - first, c1 - c0), np.uint8)
+        bands = np.empty((n, n_lines, b, c1 - c0), np.uint8)
         for k, frame in enumerate(frames):
-            cv2.transpose(frame[c0:c1, first:last], dst=rows[k])
-    out = np.empty((frames.shape[0], geometry.line_start_px.size, c1 - c0), np.float32)
-    for i, start in enumerate(geometry.line_start_px - first):
-        band = rows[:, start : start + b].sum(axis=1, dtype=np.uint16)
-        np.multiply(band, np.float32(1.0 / b), out=out[:, i], casting="unsafe")
+            for i, start in enumerate(geometry.line_start_px):
+                cv2.transpose(frame[c0:c1, start : start + b], dst=bands[k, i])
+    out = np.empty((n, n_lines, c1 - c0), np.float32)
+    np.multiply(bands.sum(axis=2, dtype=np.uint16), np.float32(1.0 / b), out=out, casting="unsafe")
     return out
 
 
@@ -663,6 +662,8 @@ def _geometry(
 
 
 _DEFAULT = TrackerSettings()
+_CHUNK_FRAMES = 256
+"""Frames measured at once: large enough for numpy's vector loops, small enough for cache."""
 
 
 def detect_edges(
@@ -694,12 +695,12 @@ def track_frames(
     lines. ``settings``: the method's parameters (:class:`TrackerSettings`).
 
     Returns one row per frame (index ``frame``, from 0) with the columns of
-    :data:`COLUMNS_UNITS`; their units are in ``attrs["units"]``.
+    :data:`COLUMNS_UNITS`; their units are in ``attrs["units"]``. Works through the frames
+    ``_CHUNK_FRAMES`` at a time, so the working memory stays bounded.
     """
-    um_per_px = _check_scale(um_per_px)
-    return _finish(
-        detect_edges(frames, axis, roi, n_lines, settings).per_frame, um_per_px, settings
-    )
+    frames = _check_frames(frames)
+    chunks = (frames[k : k + _CHUNK_FRAMES] for k in range(0, frames.shape[0], _CHUNK_FRAMES))
+    return track_chunks(chunks, um_per_px, axis, roi, n_lines, settings)
 
 
 def track_chunks(

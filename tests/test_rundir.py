@@ -91,11 +91,9 @@ def test_open_run_has_streams_units_truth_and_frames(write_protocol, tmp_path):
     assert (run.run_dir / "protocol.yaml").read_text() == path.read_text()
 
 
-def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(write_protocol, tmp_path):
-    path = write_protocol(
-        small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}, camera=True)
-    )
-    run_dir = tmp_path / "run"
+def start_realtime_run(path: Path, run_dir: Path) -> tuple[subprocess.Popen, float]:
+    """Start elps-acquire paced to the wall clock; return it once its first records are on
+    disk, with the monotonic time at which they were seen."""
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -112,17 +110,28 @@ def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(write_pro
         stderr=subprocess.PIPE,
     )
     deadline = time.monotonic() + 60
-    while not (run_dir / "control.bin").exists() or (run_dir / "control.bin").stat().st_size < 8:
+    control = run_dir / "control.bin"
+    while not control.exists() or control.stat().st_size < 8:
         assert proc.poll() is None, proc.stderr.read().decode()
         assert time.monotonic() < deadline
-        time.sleep(0.1)
+        time.sleep(0.02)
+    return proc, time.monotonic()
+
+
+def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(write_protocol, tmp_path):
+    path = write_protocol(
+        small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}, camera=True)
+    )
+    run_dir = tmp_path / "run"
+    proc, t_first = start_realtime_run(path, run_dir)
     time.sleep(3.0)
     os.kill(proc.pid, signal.SIGKILL)
+    ran_s = time.monotonic() - t_first
     proc.wait()
     ds = elps.open_run(run_dir)
     assert ds.attrs["status"] == "running"  # it never got to say otherwise
-    seconds = ds.sizes["time"] / 160
-    assert 1.5 < seconds < 60
+    recorded_s = ds.sizes["time"] / 160
+    assert ran_s - 1.0 <= recorded_s < 60
     assert ds.sizes["frame"] > 0
     assert "true_dP" in ds
 
@@ -130,24 +139,7 @@ def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(write_pro
 def test_sigterm_aborts_with_a_reason_and_a_safe_state(write_protocol, tmp_path):
     path = write_protocol(small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}))
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "elps.cli",
-            "acquire",
-            str(path),
-            "--out",
-            str(run_dir),
-            "--realtime",
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    while not (run_dir / "control.bin").exists():
-        assert proc.poll() is None, proc.stderr.read().decode()
-        time.sleep(0.1)
+    proc, _ = start_realtime_run(path, run_dir)
     time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 1
