@@ -28,6 +28,8 @@ change and the change of its own resistance enter as inputs held over the tick.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -183,31 +185,33 @@ class SimRig:
         self._switch_ticks_left = 0
         self._switch_ticks = int(round(cfg.valve_switch_time_s / tick_s))
         self.tick = 0
-        self._k_m_s_per_V = np.asarray(cfg.servo_gain_mm_s_per_V) * M_PER_MM
+        self._k_m_s_per_V = tuple(k * M_PER_MM for k in cfg.servo_gain_mm_s_per_V)
         self._dac_step_V = 2 * cfg.dac_range_V / 2**cfg.dac_bits
-        self._u = np.zeros(N_INPUTS)
         self._noise_block: list[list[float]] = []
         self._noise_next = 0
 
-    def dac(self, u_V: np.ndarray) -> np.ndarray:
+    def dac(self, u_V: np.ndarray) -> list[float]:
         """Voltages as the 16-bit bipolar DAC produces them (quantised, clipped to range)."""
         lim, step = self.cfg.dac_range_V, self._dac_step_V
-        return np.rint(np.minimum(np.maximum(u_V, -lim), lim) / step) * step
+        return [round(min(lim, max(-lim, u)) / step) * step for u in np.asarray(u_V).tolist()]
 
-    def commanded_speed_m_s(self, u_V: np.ndarray) -> np.ndarray:
-        """Stage speed demand for drive voltages, with optional stiction and cogging."""
-        v = self._k_m_s_per_V * u_V
+    def commanded_speed_m_s(self, u_V: Sequence[float]) -> list[float]:
+        """Stage speed demand (m/s) for drive voltages, with optional stiction and cogging."""
         cfg = self.cfg
+        v = [k * u for k, u in zip(self._k_m_s_per_V, u_V, strict=True)]
         if cfg.stiction_mm_s > 0:
-            v = np.where(np.abs(v) < cfg.stiction_mm_s * M_PER_MM, 0.0, v)
+            v = [0.0 if abs(vi) < cfg.stiction_mm_s * M_PER_MM else vi for vi in v]
         if cfg.cogging_fraction > 0:
-            x_mm = self.state[[X1, X2]] / M_PER_MM
-            v = v * (1 + cfg.cogging_fraction * np.sin(2 * np.pi * x_mm / cfg.cogging_pitch_mm))
+            x_mm = (self.state[X1] / M_PER_MM, self.state[X2] / M_PER_MM)
+            v = [
+                vi * (1 + cfg.cogging_fraction * math.sin(2 * math.pi * x / cfg.cogging_pitch_mm))
+                for vi, x in zip(v, x_mm, strict=True)
+            ]
         return v
 
     def advance(
         self,
-        drive_V: np.ndarray,
+        drive_V: Sequence[float],
         valve_on: bool,
         vessel_rate_m3_s: float,
         path_resistance_Pa_s_per_m3: float,
@@ -227,11 +231,11 @@ class SimRig:
         else:
             config = VALVE_ON if self.valve_on else VALVE_OFF
         G, H = self._discrete[config]
-        dp = self.state[P1] - self.state[P2]
-        self._u[:2] = self.commanded_speed_m_s(drive_V)
-        self._u[2] = vessel_rate_m3_s
-        self._u[3] = dp * (1.0 / path_resistance_Pa_s_per_m3 - 1.0 / self.R0)
-        self.state = G @ self.state + H @ self._u
+        state = self.state
+        v1, v2 = self.commanded_speed_m_s(drive_V)
+        correction = (state[P1] - state[P2]) * (1.0 / path_resistance_Pa_s_per_m3 - 1.0 / self.R0)
+        u = np.array((v1, v2, vessel_rate_m3_s, correction))
+        self.state = G.dot(state) + H.dot(u)
         self.tick += 1
 
     @property

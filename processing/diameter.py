@@ -101,6 +101,7 @@ class TrackerSettings:
         rejected.
     min_spread_px: floor of that robust sigma, pixels (noise-free frames have a sigma of 0).
     min_lines: fewer agreeing lines than this give NaN for that frame.
+    min_edge_snr: frames whose edge SNR is below this (no vessel in view) give NaN.
     full_contrast_snr: edge SNR at which the contrast score reaches 1.
     jump_mad: temporal jump threshold, robust sigmas of the frame-to-frame change.
     jumps: "flag" (keep the value, halve the confidence) or "reject" (NaN).
@@ -120,6 +121,7 @@ class TrackerSettings:
     outlier_mad: float = 3.5
     min_spread_px: float = 0.5
     min_lines: int = 3
+    min_edge_snr: float = 4.0
     full_contrast_snr: float = 10.0
     jump_mad: float = 6.0
     jumps: Literal["flag", "reject"] = "flag"
@@ -136,6 +138,7 @@ class TrackerSettings:
             "outlier_mad",
             "min_spread_px",
             "min_lines",
+            "min_edge_snr",
             "full_contrast_snr",
             "jump_mad",
         )
@@ -549,8 +552,9 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     edge = _nanmedian_rows(np.where(outer_in, 0.5 * (edge_low + edge_high), np.nan))
     snr = edge / (noise * _derivative_noise_gain(s.edge_sigma_px) + 1e-3)
     contrast = np.clip(np.nan_to_num(snr) / s.full_contrast_snr, 0.0, 1.0)
-    outer_ok = n_outer >= s.min_lines
-    inner_ok = n_inner >= s.min_lines
+    visible = np.nan_to_num(snr) >= s.min_edge_snr
+    outer_ok = visible & (n_outer >= s.min_lines)
+    inner_ok = visible & (n_inner >= s.min_lines)
 
     offset = geometry.cross_start_px + 0.5  # sample i is the centre of pixel [i, i + 1)
     per_frame = pd.DataFrame(
