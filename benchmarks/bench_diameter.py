@@ -187,32 +187,42 @@ def _errors(table: pd.DataFrame, outer_px: np.ndarray, inner_px: np.ndarray) -> 
     }
 
 
+def _best_rate(run, n_frames: int, repeats: int = 5) -> tuple[float, float]:
+    """(frames per wall-clock second, frames per CPU second), best of ``repeats`` runs: the
+    machine is shared, and the best run is the one least slowed by other processes."""
+    wall = cpu = np.inf
+    for _ in range(repeats):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        run()
+        wall = min(wall, time.perf_counter() - start)
+        cpu = min(cpu, time.process_time() - start_cpu)
+    return n_frames / wall, n_frames / cpu
+
+
 def bench_speed(n_frames: int) -> pd.DataFrame:
     config = CameraConfig()
     frames, *_ = sequence(n_frames, config)
     track_frames(frames[:8])
-    start = time.perf_counter()
-    track_frames(frames)
-    track_s = time.perf_counter() - start
-    rows = [("track in memory, 640x480, 24 lines", n_frames / track_s)]
+    rows = []
+    for axis, stack in (("horizontal", frames), ("vertical", np.ascontiguousarray(frames.mT))):
+        wall, cpu = _best_rate(lambda s=stack: track_frames(s), n_frames)
+        rows.append((f"track in memory, {axis} vessel, 24 lines", wall, cpu))
     with tempfile.TemporaryDirectory() as tmp:
         camera = Path(tmp) / "camera"
         with VideoWriter(camera, config.fps, config.width_px, config.height_px) as writer:
             for frame in frames:
                 while writer.write(frame) is None:
                     time.sleep(0.001)
-        start = time.perf_counter()
-        decoded = sum(len(chunk) for chunk in read_chunks(camera))
-        rows.append(("decode HuffYUV camera folder", decoded / (time.perf_counter() - start)))
-        start = time.perf_counter()
-        track_video(camera, progress=False)
-        rows.append(("track_video (decode + track)", n_frames / (time.perf_counter() - start)))
+        decode = _best_rate(lambda: sum(len(c) for c in read_chunks(camera)), n_frames, 2)
+        rows.append(("decode HuffYUV camera folder (elps.video)", *decode))
+        both = _best_rate(lambda: track_video(camera, progress=False), n_frames, 2)
+        rows.append(("track_video on it (decode + track)", *both))
     tif = shared_data_dir() / "vasotracker_artery" / "artery_every5th.tif"
     if tif.exists():
-        start = time.perf_counter()
-        decoded = sum(len(chunk) for chunk in read_chunks(tif))
-        rows.append(("decode real TIFF, 512x640", decoded / (time.perf_counter() - start)))
-    return pd.DataFrame(rows, columns=["what", "frames_per_s"]).set_index("what")
+        decode = _best_rate(lambda: sum(len(c) for c in read_chunks(tif)), 120, 2)
+        rows.append(("decode real multi-page TIFF, 512x640", *decode))
+    columns = ["what", "frames_per_s", "frames_per_cpu_s"]
+    return pd.DataFrame(rows, columns=columns).set_index("what")
 
 
 ACCURACY_CASES = {
@@ -277,15 +287,18 @@ def bench_real() -> pd.DataFrame | None:
     def summary(outer: np.ndarray, inner: np.ndarray) -> dict:
         first = float(np.nanmedian(outer[:10]))
         low = int(np.nanargmin(outer))
+        trough = int(pd.Series(outer).rolling(5, center=True).median().idxmin())
         return {
             "median_outer_px": float(np.nanmedian(outer)),
             "median_inner_px": float(np.nanmedian(inner)),
             "first_10_outer_px": first,
             "min_outer_px": float(outer[low]),
             "min_at_index": low,
+            "trough_at_index (5-frame median)": trough,
             "min/first": float(outer[low]) / first,
             "inner_at_min_px": float(inner[low]),
             "frames_tracked": f"{int(np.isfinite(outer).sum())}/{outer.size}",
+            "inner_tracked": f"{int(np.isfinite(inner).sum())}/{inner.size}",
         }
 
     table = pd.DataFrame(
@@ -310,7 +323,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="frames per speed test")
     args = parser.parse_args()
-    pd.set_option("display.width", 160)
+    pd.set_option("display.width", 200)
+    pd.set_option("display.max_columns", None)
     pd.set_option("display.float_format", lambda v: f"{v:.3f}")
     print("1. Speed (2-core machine)\n", bench_speed(args.frames), "\n", sep="")
     print("2. Accuracy on simulated frames, pixels\n", bench_accuracy(60), "\n", sep="")

@@ -100,8 +100,11 @@ class TrackerSettings:
     outlier_mad: lines further than this many robust sigmas from the frame's trend are
         rejected.
     min_spread_px: floor of that robust sigma, pixels (noise-free frames have a sigma of 0).
-    min_lines: fewer agreeing lines than this give NaN for that frame.
+    min_line_fraction: a frame where fewer than this fraction of the lines (and fewer than
+        2) agree gives NaN.
     min_edge_snr: frames whose edge SNR is below this (no vessel in view) give NaN.
+    min_edge_balance: a line whose weaker outer edge has less than this fraction of the
+        stronger one's gradient is not measured (one wall out of view, a pin).
     full_contrast_snr: edge SNR at which the contrast score reaches 1.
     jump_mad: temporal jump threshold, robust sigmas of the frame-to-frame change.
     jumps: "flag" (keep the value, halve the confidence) or "reject" (NaN).
@@ -120,8 +123,9 @@ class TrackerSettings:
     min_wall_px: float = 3.0
     outlier_mad: float = 3.5
     min_spread_px: float = 0.5
-    min_lines: int = 3
+    min_line_fraction: float = 0.25
     min_edge_snr: float = 4.0
+    min_edge_balance: float = 0.35
     full_contrast_snr: float = 10.0
     jump_mad: float = 6.0
     jumps: Literal["flag", "reject"] = "flag"
@@ -137,7 +141,6 @@ class TrackerSettings:
             "inner_refine_px",
             "outlier_mad",
             "min_spread_px",
-            "min_lines",
             "min_edge_snr",
             "full_contrast_snr",
             "jump_mad",
@@ -146,7 +149,12 @@ class TrackerSettings:
             value = getattr(self, name)
             if not (np.isscalar(value) and value > 0):
                 raise InputError(f"TrackerSettings.{name}: expected > 0, got {value!r}")
-        for name in ("edge_fraction", "inner_level_fraction"):
+        for name in (
+            "edge_fraction",
+            "inner_level_fraction",
+            "min_edge_balance",
+            "min_line_fraction",
+        ):
             value = getattr(self, name)
             if not (np.isscalar(value) and 0 < value <= 1):
                 raise InputError(f"TrackerSettings.{name}: expected in (0, 1], got {value!r}")
@@ -498,10 +506,16 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         u, edge = _outermost_peak(strength[..., : int(hi.max()) + 1], lo, hi, s.edge_fraction)
         outer_u.append(u)
         outer_edge.append(edge)
-    outer_low = a0 + outer_u[0]
-    outer_high = b1 - 1 - outer_u[1]
+    # The two walls of a vessel have comparable contrast; a lopsided pair is one wall and
+    # something else (the other wall out of view, a pin).
     edge_low, edge_high = outer_edge
-    u_low, u_high = outer_u
+    with np.errstate(invalid="ignore", divide="ignore"):
+        balanced = np.minimum(edge_low, edge_high) >= s.min_edge_balance * np.maximum(
+            edge_low, edge_high
+        )
+    u_low, u_high = (np.where(balanced, u, np.nan) for u in outer_u)
+    outer_low = a0 + u_low
+    outer_high = b1 - 1 - u_high
     outer_in, outer_w, outer_spread, n_outer = _robust_trend(
         outer_high - outer_low, line_pos, s.outlier_mad, s.min_spread_px
     )
@@ -553,8 +567,9 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     snr = edge / (noise * _derivative_noise_gain(s.edge_sigma_px) + 1e-3)
     contrast = np.clip(np.nan_to_num(snr) / s.full_contrast_snr, 0.0, 1.0)
     visible = np.nan_to_num(snr) >= s.min_edge_snr
-    outer_ok = visible & (n_outer >= s.min_lines)
-    inner_ok = visible & (n_inner >= s.min_lines)
+    min_lines = max(2.0, s.min_line_fraction * n_lines)
+    outer_ok = visible & (n_outer >= min_lines)
+    inner_ok = visible & (n_inner >= min_lines)
 
     offset = geometry.cross_start_px + 0.5  # sample i is the centre of pixel [i, i + 1)
     per_frame = pd.DataFrame(

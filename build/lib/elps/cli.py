@@ -1,2 +1,0 @@
-def acquire_main():
-    print("x")

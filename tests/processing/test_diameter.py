@@ -1,0 +1,394 @@
+"""Diameter tracking against the simulated camera's ground truth, hard synthetic frames,
+the real artery video (VasoTracker 2's output beside it), video input and bad input."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from elps.acquisition.camera import edge_positions_px, render_frame
+from elps.acquisition.config import CameraConfig
+from elps.errors import InputError
+from elps.processing.diameter import (
+    COLUMNS_UNITS,
+    TrackerSettings,
+    detect_axis,
+    detect_edges,
+    read_chunks,
+    track_frames,
+    track_video,
+)
+from elps.video import VideoWriter
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _bench():
+    """benchmarks/bench_diameter.py, which holds the hard-case (pin, bubbles, focus) makers."""
+    spec = importlib.util.spec_from_file_location(
+        "bench_diameter", ROOT / "benchmarks" / "bench_diameter.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _bench()
+
+
+def _shared_data() -> Path:
+    env = os.environ.get("ELPS_SHARED_DATA")
+    return Path(env) if env else ROOT / ".." / "shared" / "data"
+
+
+ARTERY = _shared_data() / "vasotracker_artery"
+needs_artery = pytest.mark.skipif(
+    not (ARTERY / "artery_every5th.tif").exists()
+    or not (ARTERY / "vasotracker2_output_every5th.csv").exists(),
+    reason="real artery data (../shared/data/vasotracker_artery) not present",
+)
+
+
+def _rms(error: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(error))))
+
+
+# --- simulated frames with known diameters -------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},
+        {"noise_sigma": 10.0},
+        {"noise_sigma": 20.0},
+        {"blur_sigma_px": 0.0},
+        {"blur_sigma_px": 2.5},
+        {"drift_um_per_min": 60.0},
+        {"vessel_axis": "vertical"},
+        {"illumination_gradient": 0.5, "noise_sigma": 10.0, "blur_sigma_px": 2.0},
+    ],
+    ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()) or "default",
+)
+def test_outer_diameter_within_half_a_pixel_rms_of_the_truth(overrides):
+    config = CameraConfig(**overrides)
+    # 25 s between frames: the drift sweeps its whole period (+-48 px at 60 µm/min).
+    frames, outer_px, inner_px, _ = bench.sequence(24, config, seed=5, frame_interval_s=25.0)
+    table = track_frames(frames)
+    assert table["outer_diameter"].notna().all()
+    assert _rms(table["outer_diameter"] - outer_px) <= 0.5
+    assert table["confidence"].min() > 0.8
+
+
+def test_default_camera_accuracy_outer_and_inner():
+    frames, outer_px, inner_px, _ = bench.sequence(30, CameraConfig(), seed=6)
+    table = track_frames(frames)
+    assert _rms(table["outer_diameter"] - outer_px) < 0.1
+    assert abs(np.mean(table["outer_diameter"] - outer_px)) < 0.05
+    assert _rms(table["inner_diameter"] - inner_px) < 1.0
+
+
+def test_microns_scale_and_units():
+    config = CameraConfig()
+    frames, outer_px, _, _ = bench.sequence(6, config, seed=7)
+    in_px = track_frames(frames)
+    in_um = track_frames(frames, um_per_px=config.um_per_px)
+    for column in ("outer_diameter", "inner_diameter", "center", "outer_spread"):
+        np.testing.assert_allclose(in_um[column], config.um_per_px * in_px[column])
+    np.testing.assert_allclose(in_um["confidence"], in_px["confidence"])
+    assert in_um.attrs["units"]["outer_diameter"] == "um"
+    assert in_px.attrs["units"]["outer_diameter"] == "px"
+    assert list(in_um.columns) == list(COLUMNS_UNITS)
+    assert in_um.index.name == "frame" and list(in_um.index) == list(range(6))
+
+
+def test_centre_and_edges_match_the_cameras_convention():
+    config = CameraConfig(vessel_axis="vertical")
+    offsets_um = np.linspace(-60.0, 60.0, 7)
+    frames = np.stack(
+        [
+            render_frame(
+                520.0, 430.0, config=config, rng=np.random.default_rng(k), center_offset_um=c
+            )
+            for k, c in enumerate(offsets_um)
+        ]
+    )
+    truth = np.array(
+        [edge_positions_px(520.0, 430.0, config=config, center_offset_um=c) for c in offsets_um]
+    )
+    table = track_frames(frames)
+    np.testing.assert_allclose(table["center"], truth[:, [0, 3]].mean(axis=1), atol=0.05)
+    edges = detect_edges(frames)
+    np.testing.assert_allclose(np.median(edges.outer_low_px, axis=1), truth[:, 0], atol=0.15)
+    np.testing.assert_allclose(np.median(edges.outer_high_px, axis=1), truth[:, 3], atol=0.15)
+    np.testing.assert_allclose(np.median(edges.inner_low_px, axis=1), truth[:, 1], atol=0.6)
+    np.testing.assert_allclose(np.median(edges.inner_high_px, axis=1), truth[:, 2], atol=0.6)
+
+
+def test_tilted_vessel_diameter_is_perpendicular_to_its_axis():
+    big = CameraConfig(width_px=900, height_px=700, noise_sigma=0.0, lumen_texture=0.0)
+    frame = render_frame(500.0, 420.0, config=big, rng=np.random.default_rng(0))
+    angle_deg = 6.0
+    rotation = cv2.getRotationMatrix2D((450.0, 350.0), angle_deg, 1.0)
+    rotated = cv2.warpAffine(frame, rotation, (900, 700), flags=cv2.INTER_CUBIC)
+    crop = rotated[110:590, 130:770]
+    table = track_frames(crop[None], axis="horizontal")
+    assert abs(abs(table["tilt_deg"].iloc[0]) - angle_deg) < 0.2
+    assert abs(table["outer_diameter"].iloc[0] - 250.0) < 0.5  # 500 µm at 2 µm/px
+
+
+def test_axis_found_from_the_image():
+    for axis in ("horizontal", "vertical"):
+        config = CameraConfig(vessel_axis=axis, illumination_gradient=0.5)
+        frame = render_frame(400.0, 330.0, config=config, rng=np.random.default_rng(1))
+        assert detect_axis(frame) == axis
+
+
+def test_roi_limits_the_scan_lines():
+    config = CameraConfig()
+    frames, outer_px, _, edges = bench.sequence(4, config, seed=8)
+    pinned = np.stack(
+        [
+            bench.add_pin(f, e, True, gap_px=2.0, tip_along=0.3)
+            for f, e in zip(frames, edges, strict=True)
+        ]
+    )
+    table = track_frames(pinned, roi=(320, 0, 640, 480))  # the pin lies left of x = 200
+    assert _rms(table["outer_diameter"] - outer_px) < 0.1
+    geometry = detect_edges(pinned, roi=(320, 0, 640, 480)).geometry
+    assert geometry.line_start_px.min() >= 320
+
+
+# --- hard synthetic frames -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("axis", ["horizontal", "vertical"])
+def test_pin_bubbles_and_focus_drift(axis):
+    frames, outer_px, inner_px = bench.hard_frames(30, CameraConfig(vessel_axis=axis), seed=3)
+    table = track_frames(frames)
+    assert table["outer_diameter"].notna().all()
+    assert _rms(table["outer_diameter"] - outer_px) < 0.5  # VasoTracker 2: ~2.3 px
+    assert np.max(np.abs(table["outer_diameter"] - outer_px)) < 2.0
+
+
+def test_a_pin_in_nearly_half_the_lines_is_rejected():
+    config = CameraConfig()
+    frames, outer_px, _, edges = bench.sequence(6, config, seed=9)
+    pinned = np.stack(
+        [
+            bench.add_pin(f, e, True, gap_px=3.0, angle_deg=6.0)
+            for f, e in zip(frames, edges, strict=True)
+        ]
+    )
+    table = track_frames(pinned)
+    assert _rms(table["outer_diameter"] - outer_px) < 0.2
+
+
+# --- temporal consistency and confidence ---------------------------------------------------
+
+
+def _series(outer_um: np.ndarray) -> np.ndarray:
+    config = CameraConfig()
+    rng = np.random.default_rng(4)
+    return np.stack([render_frame(o, o - 80.0, config=config, rng=rng) for o in outer_um])
+
+
+def test_single_frame_jump_is_flagged_or_rejected_but_a_contraction_is_not():
+    outer_um = np.concatenate([np.full(10, 500.0), np.linspace(500.0, 380.0, 6), np.full(8, 380.0)])
+    spiked = outer_um.copy()
+    spiked[5] = 560.0  # one frame 30 px off both neighbours
+    frames = _series(spiked)
+    flagged = track_frames(frames)
+    assert flagged["jump"].tolist() == [k == 5 for k in range(outer_um.size)]
+    plain = track_frames(frames, settings=TrackerSettings(jump_mad=1e9))
+    assert flagged["confidence"].iloc[5] == pytest.approx(0.5 * plain["confidence"].iloc[5])
+    rejected = track_frames(frames, settings=TrackerSettings(jumps="reject"))
+    assert np.isnan(rejected["outer_diameter"].iloc[5])
+    assert rejected["outer_diameter"].drop(index=5).notna().all()
+
+
+def test_optional_running_median():
+    outer_um = np.full(9, 500.0)
+    outer_um[4] = 540.0
+    frames = _series(outer_um)
+    smoothed = track_frames(frames, settings=TrackerSettings(smooth_frames=3))
+    assert abs(smoothed["outer_diameter"].iloc[4] - 250.0) < 0.2
+    assert track_frames(frames)["outer_diameter"].iloc[4] == pytest.approx(270.0, abs=0.2)
+
+
+def test_vessel_partly_out_of_view_gives_nan():
+    config = CameraConfig()
+    offsets_um = [0.0, 330.0, -330.0]  # 600 µm vessel: one wall beyond the frame's edge
+    frames = np.stack(
+        [
+            render_frame(
+                600.0, 520.0, config=config, rng=np.random.default_rng(0), center_offset_um=c
+            )
+            for c in offsets_um
+        ]
+    )
+    table = track_frames(frames)
+    assert table["outer_diameter"].iloc[0] == pytest.approx(300.0, abs=0.2)
+    assert table["outer_diameter"].iloc[1:].isna().all()
+    assert (table["confidence"].iloc[1:] == 0).all()
+
+
+def test_confidence_falls_with_contrast_and_a_blank_frame_gives_nan():
+    config = CameraConfig(noise_sigma=3.0)
+    frame = render_frame(500.0, 420.0, config=config, rng=np.random.default_rng(2))
+    faint = (200 + (frame.astype(np.float32) - 200) * 0.08).astype(np.uint8)
+    rng = np.random.default_rng(3)
+    faint = np.clip(faint + rng.normal(0, 3, faint.shape), 0, 255).astype(np.uint8)
+    blank = np.clip(200 + rng.normal(0, 3, frame.shape), 0, 255).astype(np.uint8)
+    table = track_frames(np.stack([frame, faint, blank]), axis="horizontal")
+    assert table["confidence"].iloc[0] > 0.95
+    assert 0 < table["confidence"].iloc[1] < table["confidence"].iloc[0]
+    assert np.isnan(table["outer_diameter"].iloc[2]) and table["confidence"].iloc[2] == 0
+
+
+# --- real artery video ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def artery():
+    return track_video(ARTERY / "artery_every5th.tif", progress=False), pd.read_csv(
+        ARTERY / "vasotracker2_output_every5th.csv"
+    )
+
+
+@needs_artery
+def test_real_artery_every_frame_tracked(artery):
+    ours, _ = artery
+    assert len(ours) == 120
+    assert ours[["outer_diameter", "inner_diameter"]].notna().all().all()
+    assert ours["confidence"].min() > 0.7
+
+
+@needs_artery
+def test_real_artery_against_vasotracker(artery):
+    ours, theirs = artery
+    outer = ours["outer_diameter"].to_numpy()
+    vt_outer = theirs["avg_outer_diam_px"].to_numpy()
+    # Same course: the two traces move together frame by frame.
+    assert np.corrcoef(outer, vt_outer)[0, 1] > 0.99
+    # VasoTracker's 3 x 21 px boxcar smoothing moves its outer edges ~5 px outwards on this
+    # vessel's thin dark outer lamina (docs/diameter.md); ours sit on the visible boundary.
+    ratio = np.median(outer) / np.median(vt_outer)
+    assert 0.93 < ratio < 1.0
+    # The constriction: timing (original frame ~275, index ~55) and relative depth.
+    low = int(np.argmin(outer))
+    assert 50 <= low <= 62
+    depth = outer[low] / np.median(outer[:10])
+    vt_depth = vt_outer.min() / np.median(vt_outer[:10])
+    assert abs(depth - vt_depth) < 0.03
+    # The inner diameter is kept at full constriction, close to VasoTracker's.
+    inner = ours["inner_diameter"].to_numpy()
+    assert np.all(np.isfinite(inner[low - 3 : low + 4]))
+    assert ours["inner_confidence"].iloc[low - 3 : low + 4].min() > 0.7
+    assert abs(inner[low] - theirs["avg_inner_diam_px"].iloc[low]) < 8
+
+
+# --- video input ---------------------------------------------------------------------------
+
+
+def _small_frames(n: int = 12) -> np.ndarray:
+    config = CameraConfig(width_px=320, height_px=240, um_per_px=4.0)
+    rng = np.random.default_rng(0)
+    return np.stack(
+        [render_frame(500.0 + 5 * k, 420.0 + 5 * k, config=config, rng=rng) for k in range(n)]
+    )
+
+
+def test_track_video_camera_folder_matches_in_memory(tmp_path):
+    frames = _small_frames()
+    with VideoWriter(tmp_path / "camera", 30.0, 320, 240, codec="FFV1", segment_frames=5) as w:
+        for frame in frames:
+            assert w.write(frame) is not None
+    assert sorted(p.name for p in (tmp_path / "camera").iterdir())[:2] == [
+        "video_0000.avi",
+        "video_0001.avi",
+    ]
+    from_video = track_video(tmp_path / "camera", um_per_px=4.0, chunk_frames=4, progress=False)
+    in_memory = track_frames(frames, um_per_px=4.0)
+    pd.testing.assert_frame_equal(from_video, in_memory)
+
+
+def test_track_video_single_file_and_tiff(tmp_path):
+    frames = _small_frames()
+    avi = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(avi), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, (320, 240), False)
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    tif = tmp_path / "clip.tif"
+    assert cv2.imwritemulti(str(tif), list(frames))
+    in_memory = track_frames(frames)
+    for source in (avi, tif):
+        assert sum(len(c) for c in read_chunks(source, chunk_frames=5)) == len(frames)
+        pd.testing.assert_frame_equal(track_video(source, chunk_frames=5), in_memory)
+
+
+def test_unreadable_or_missing_video_names_the_file(tmp_path):
+    garbage = tmp_path / "broken.avi"
+    garbage.write_bytes(b"not a video" * 100)
+    with pytest.raises(InputError, match="broken.avi"):
+        track_video(garbage)
+    bad_tif = tmp_path / "broken.tif"
+    bad_tif.write_bytes(b"II*\x00garbage")
+    with pytest.raises(InputError, match="broken.tif"):
+        track_video(bad_tif)
+    with pytest.raises(InputError, match="missing.avi"):
+        track_video(tmp_path / "missing.avi")
+    (tmp_path / "empty_camera").mkdir()
+    with pytest.raises(InputError, match="empty_camera"):
+        track_video(tmp_path / "empty_camera")
+
+
+# --- bad input -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("frames", "message"),
+    [
+        (np.zeros((2, 64, 64), np.float32), "frames: expected dtype uint8"),
+        (np.zeros((2, 64, 64, 3), np.uint8), r"frames: expected shape \(n, h, w\)"),
+        (np.zeros((0, 64, 64), np.uint8), r"frames: expected shape \(n, h, w\)"),
+        ([[1, 2], [3, 4]], "frames: expected a numpy array"),
+    ],
+)
+def test_bad_frames(frames, message):
+    with pytest.raises(InputError, match=message):
+        track_frames(frames)
+
+
+def test_bad_arguments():
+    frames = np.full((1, 64, 64), 200, np.uint8)
+    cases = [
+        ({"um_per_px": 0.0}, "um_per_px"),
+        ({"um_per_px": float("nan")}, "um_per_px"),
+        ({"axis": "diagonal"}, "axis"),
+        ({"roi": (10, 10, 5, 5)}, "roi"),
+        ({"roi": (0, 0, 100, 64)}, "roi"),
+        ({"roi": (0, 0, 10, 64), "axis": "vertical"}, "roi"),
+        ({"n_lines": 0}, "n_lines"),
+        ({"settings": {"band_px": 8}}, "settings"),
+    ]
+    for kwargs, name in cases:
+        with pytest.raises(InputError, match=name):
+            track_frames(frames, **kwargs)
+    for field, value in [
+        ("band_px", 0),
+        ("edge_fraction", 1.5),
+        ("jumps", "drop"),
+        ("min_wall_px", -1),
+    ]:
+        with pytest.raises(InputError, match=f"TrackerSettings.{field}"):
+            TrackerSettings(**{field: value})
+    with pytest.raises(InputError, match="chunk_frames"):
+        next(read_chunks("anything.avi", chunk_frames=0))
