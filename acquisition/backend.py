@@ -22,6 +22,8 @@ class Backend(ABC):
     """A rig driven tick by tick by ``elps.acquisition.loop.run_protocol``."""
 
     name: str = "backend"
+    #: ticks between a command and the tick it takes effect (0: at once, as in the simulator)
+    command_delay_ticks: int = 0
     truth_columns: Sequence[Column] = ()
     frame_truth_columns: Sequence[Column] = ()
 
@@ -55,4 +57,9 @@ class Backend(ABC):
 
     def take_frames(self) -> list[tuple[CameraFrame, float]]:
         """Camera frames captured since the last call, each with its host arrival time (s)."""
+        return []
+
+    def take_events(self) -> list[tuple[float, str, str, dict]]:
+        """Device events since the last call (status lines, missed deadlines): (host time s,
+        kind, message, extra fields), for the run's events.jsonl."""
         return []

@@ -552,10 +552,14 @@ class _Realisation:
         """This realisation with the blocks ``free`` (among H, D, x0, in which the prediction
         error is affine) set to their linear least-squares values."""
         zero = self.replace(**{b: np.zeros_like(getattr(self, b)) for b in free})
-        dirs = zero.directions(np.eye(zero.vector(free).size), free)
-        e, de = zero.sensitivities(dirs, u, y)
+        return zero.fitted(zero.directions(np.eye(zero.vector(free).size), free), u, y)
+
+    def fitted(self, dirs: _Realisation, u: np.ndarray, y: np.ndarray) -> _Realisation:
+        """This realisation moved along ``dirs`` by the linear least-squares step (exact when
+        the prediction error is affine along them)."""
+        e, de = self.sensitivities(dirs, u, y)
         J = de.transpose(0, 2, 1).reshape(e.size, -1)
-        return zero.moved(dirs, np.linalg.lstsq(J, -e.ravel(), rcond=None)[0])
+        return self.moved(dirs, np.linalg.lstsq(J, -e.ravel(), rcond=None)[0])
 
     def innovation_covariance(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         _, e = self.innovations(u, y)
@@ -662,7 +666,7 @@ class _Subspace:
         self, order: int, u: np.ndarray, y: np.ndarray, free: tuple[str, ...]
     ) -> _Realisation:
         """(G, C) by shift invariance of Γ, (H, D) by least squares on the simulation error,
-        K by the filter Riccati equation (or K = 0 when that predicts better, by the
+        K by least squares with ARX innovations (or K = 0 when that predicts better, by the
         determinant of the innovation covariance), x0 by least squares on the prediction
         error."""
         n, m, p = order, self.m, self.p
@@ -680,41 +684,43 @@ class _Subspace:
             G = _reflect_poles(G)
         zero = _Realisation(G, np.zeros((n, m)), C, np.zeros((p, m)), np.zeros((n, p)), np.zeros(n))
         real = zero.least_squares(tuple(b for b in ("H", "D", "x0") if b in free), u, y)
-        candidates = [real.replace(K=self._kalman_gain(real, gamma, u, y)), real]
+        candidates = [_innovation_gain(real, u, y, self.horizon, "D" in free), real]
         if "x0" in free:
             candidates = [c.least_squares(("x0",), u, y) for c in candidates]
-        # The short past horizon can make the state-sequence K worse than none at all.
         return min(candidates, key=lambda c: np.linalg.det(c.innovation_covariance(u, y)))
 
-    def _kalman_gain(
-        self, real: _Realisation, gamma: np.ndarray, u: np.ndarray, y: np.ndarray
-    ) -> np.ndarray:
-        """K from the covariances of the state-sequence residuals via the filter Riccati eq.
 
-        The states X = Γ⁺ (Yf /_Uf Wp) are one linear map of the past data w_p, so successive
-        columns share one basis; the residuals of x[k+1] = G x + H u and y = C x + D u give
-        the noise covariances (Q, S, R).
-        """
-        i, m, p, n = self.horizon, self.m, self.p, real.n
-        mi, wi = m * i, (m + p) * i
-        L22, L32 = self.L[mi : mi + wi, mi : mi + wi], self.L[mi + wi :, mi : mi + wi]
-        past = np.vstack([_hankel(u, 2 * i)[:mi], _hankel(y, 2 * i)[: p * i]])
-        X = np.linalg.lstsq(gamma, L32 @ np.linalg.lstsq(L22, past, rcond=1e-12)[0], rcond=None)[0]
-        uk, yk = u[i : i + X.shape[1]].T, y[i : i + X.shape[1]].T
-        W = X[:, 1:] - real.G @ X[:, :-1] - real.H @ uk[:, :-1]
-        V = (yk - real.C @ X - real.D @ uk)[:, :-1]
-        cov = np.cov(np.vstack([W, V]), bias=True)
-        Q, S, R = cov[:n, :n], cov[:n, n:], cov[n:, n:]
-        try:
-            P = scipy.linalg.solve_discrete_are(real.G.T, real.C.T, Q, R, s=S)
-            K = (real.G @ P @ real.C.T + S) @ np.linalg.inv(real.C @ P @ real.C.T + R)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            logger.warning("Riccati equation for K failed (%s); starting from K = 0", exc)
-            return np.zeros((n, p))
-        if real.replace(K=K).radius() >= 1.0:
-            logger.warning("subspace K gives an unstable predictor; starting from K = 0")
-            return np.zeros((n, p))
-        return K
+def _innovation_gain(
+    real: _Realisation, u: np.ndarray, y: np.ndarray, arx_order: int, with_D: bool
+) -> _Realisation:
+    """``real`` with K fitted by linear least squares, the innovations taken from an ARX model.
+
+    The innovations ê of a high-order ARX model (``arx_order`` past samples of y and u)
+    stand in for e; then y - ê = C x + D u with x[k+1] = G x + H u + K ê is linear in
+    (K, x0). Returns ``real`` unchanged when the fitted predictor G - K C is unstable.
+    """
+    N, m = u.shape
+    n, p = real.n, y.shape[1]
+    regressors = [_hankel(y[:-1], arx_order), _hankel(u[:-1], arx_order)]
+    if with_D:
+        regressors.append(u[arx_order:].T)
+    Z = np.vstack(regressors)
+    target = y[arx_order:].T
+    e_hat = np.zeros_like(y)
+    e_hat[arx_order:] = (target - np.linalg.lstsq(Z.T, target.T, rcond=None)[0].T @ Z).T
+    aug = _Realisation(
+        real.G, np.hstack([real.H, np.zeros((n, p))]), real.C,
+        np.hstack([real.D, np.eye(p)]), np.zeros((n, p)), np.zeros(n),
+    )
+    free = ("H", "x0")
+    mask = np.concatenate([np.tile(np.arange(m + p) >= m, n), np.ones(n, bool)])
+    basis = np.eye(mask.size)[:, mask]
+    fit = aug.fitted(aug.directions(basis, free), np.hstack([u, e_hat]), y)
+    candidate = real.replace(K=fit.H[:, m:])
+    if candidate.radius() >= 1.0:
+        logger.info("ARX-based K gives an unstable predictor; starting from K = 0")
+        return real
+    return candidate
 
 
 def _hankel(signal: np.ndarray, rows: int) -> np.ndarray:

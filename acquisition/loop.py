@@ -21,6 +21,7 @@ from elps.acquisition.config import SafetyConfig
 from elps.acquisition.control import MovingAverage, MPCController
 from elps.acquisition.protocol import References
 from elps.acquisition.valve import ValveLogic
+from elps.errors import RigFault
 from elps.rundir import Column, RunWriter, TableWriter
 from elps.video import VideoWriter
 
@@ -105,6 +106,7 @@ def run_protocol(
     video: VideoWriter | None = None,
     realtime: bool = False,
     progress: bool = True,
+    command_delay_ticks: int = 0,
 ) -> RunOutcome:
     """Run the references tick by tick on ``backend`` and record everything in ``writer``.
 
@@ -120,13 +122,23 @@ def run_protocol(
     video : where camera frames go (None: no video).
     realtime : pace ticks to the wall clock instead of running as fast as possible.
     progress : show a progress bar (stage, simulated time, real-time factor).
+    command_delay_ticks : ticks before the backend applies a command (1 on the link backends);
+        the controller then gets the references from step k+1+delay on and must account for
+        the delay itself (``elps.acquisition.delay.DelayCompensatedMPC``).
+
+    A ``RigFault`` from the backend (lost link, device error) ends the run as an interlock
+    does: safe state first, then the fault is recorded and the run is ``aborted``.
     """
     n_ticks = len(refs.t_s)
     Hp = controller.gains.Hp
     rate_hz = 1.0 / (refs.t_s[1] - refs.t_s[0]) if n_ticks > 1 else 1.0
     ref_pad = np.vstack(
-        [np.column_stack([refs.dP, refs.Pavg]), np.tile([refs.dP[-1], refs.Pavg[-1]], (Hp + 1, 1))]
+        [
+            np.column_stack([refs.dP, refs.Pavg]),
+            np.tile([refs.dP[-1], refs.Pavg[-1]], (Hp + 1 + command_delay_ticks, 1)),
+        ]
     )
+    first_ref = 1 + command_delay_ticks
     ma = MovingAverage(moving_average_samples, 2)
     valve = ValveLogic(valve_toggle_mm)
     frames_table: TableWriter | None = None
@@ -183,7 +195,7 @@ def run_protocol(
                 )
             y_hat = controller.y_hat
             if trip is None:
-                u = controller.step(y, ref_pad[k + 1 : k + 1 + Hp])
+                u = controller.step(y, ref_pad[k + first_ref : k + first_ref + Hp])
             else:
                 u = np.zeros(2)
                 flags |= FLAG_INTERLOCK
@@ -217,6 +229,8 @@ def run_protocol(
             if trip is not None:
                 raise Interlock(trip)
             reading = backend.step(valve.drive_voltages(u), valve.on)
+            for t_event, kind, message, fields in backend.take_events():
+                writer.events.write(t_event, k, kind, message, **fields)
             if video is not None:
                 for frame, t_host in backend.take_frames():
                     if video.write(frame.image, wait=not realtime) is not None:
@@ -245,6 +259,11 @@ def run_protocol(
         status, reason = "aborted", f"interlock: {exc}"
         writer.events.write(backend.host_time_s(), k, "interlock", str(exc))
         log.error("run aborted at tick %d: %s", k, exc)
+    except RigFault as exc:
+        backend.safe_state()
+        status, reason = "aborted", f"fault: {exc}"
+        writer.events.write(backend.host_time_s(), k, "fault", str(exc))
+        log.error("run aborted at tick %d: %s", k, exc)
     except KeyboardInterrupt:
         backend.safe_state()
         status, reason = "aborted", "interrupted (SIGINT/SIGTERM)"
@@ -256,10 +275,12 @@ def run_protocol(
         raise
     finally:
         backend.safe_state()
+        backend.close()
+        for t_event, kind, message, fields in backend.take_events():
+            writer.events.write(t_event, k, kind, message, **fields)
         writer.events.write(
             backend.host_time_s(), k, "safe_state", "0 V on both drives, valve released"
         )
-        backend.close()
         bar.close()
         dropped = 0
         if video is not None:

@@ -4,6 +4,7 @@ backend and the run directory, run the loop. This is what ``elps-acquire`` does.
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 from dataclasses import dataclass
 from datetime import datetime
@@ -12,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 import elps
+from elps.acquisition.backend import Backend
 from elps.acquisition.control import (
     AUTHORS_KALMAN_QN,
     AUTHORS_KALMAN_RN,
@@ -21,6 +23,8 @@ from elps.acquisition.control import (
     design_mpc,
     kalman_predictor_gain,
 )
+from elps.acquisition.delay import CommandDelay, DelayCompensatedMPC
+from elps.acquisition.link import LinkBackend
 from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
 from elps.acquisition.model import StateSpaceModel, load_model, model_to_dict, reference_model_path
 from elps.acquisition.protocol import (
@@ -32,6 +36,7 @@ from elps.acquisition.protocol import (
 )
 from elps.acquisition.rig import linear_model
 from elps.acquisition.sim import SimBackend
+from elps.acquisition.uno32 import Uno32Backend, Uno32Port, run_board_mpc
 from elps.acquisition.vessel import draw_vessel, poiseuille_resistance
 from elps.acquisition.waveforms import Table
 from elps.errors import InputError
@@ -106,6 +111,28 @@ def _copy_tables(protocol: Protocol, run_dir: Path) -> None:
                 shutil.copyfile(waveform.path, target)
 
 
+@dataclass(frozen=True)
+class SerialOptions:
+    """How to reach a rig over a serial port (``uno32`` and ``link`` backends).
+
+    port : the serial device (default: the protocol's ``port``).
+    uno32_mode : firmware mode on the uno32 backend: 'c' (MPC on the board, the published
+        set-up), 'i' or 'd' (host-side MPC through the open-loop modes; no valve switching).
+    reset_wait_s : uno32: wait after opening the port while the board resets.
+    timeout_s : longest wait for the next line/sample during a run before it is a fault.
+    start_timeout_s : longest wait for the handshake and the first tick.
+    """
+
+    port: str | None = None
+    uno32_mode: str = "c"
+    reset_wait_s: float = 7.0
+    timeout_s: float = 0.2
+    start_timeout_s: float = 10.0
+
+
+BACKENDS = ("sim", "uno32", "link")
+
+
 def acquire(
     protocol_path: str | Path,
     out: str | Path | None = None,
@@ -114,11 +141,18 @@ def acquire(
     backend: str | None = None,
     realtime: bool = False,
     progress: bool = True,
+    serial_options: SerialOptions | None = None,
+    command_delay_ticks: int | None = None,
 ) -> Acquisition:
     """Run a protocol and write its run directory.
 
     Everything that can be checked is checked before anything moves: the protocol, the
     model, the gains and the output directory.
+
+    ``backend`` is 'sim' (default), 'uno32' (the original firmware) or 'link' (host control
+    over the framed link protocol); the last two need ``serial_options.port``.
+    ``command_delay_ticks`` = 1 on the sim backend reproduces the link's one-tick command
+    delay in-process (the hardware backends set it themselves).
     """
     protocol_path = Path(protocol_path)
     if not protocol_path.exists() and protocol_path.suffix == "" and protocol_path.parent == Path():
@@ -127,23 +161,70 @@ def acquire(
     if seed is not None:
         protocol = protocol.model_copy(update={"seed": seed})
     backend_name = backend or protocol.backend
-    if backend_name != "sim":
+    if backend_name not in BACKENDS:
+        raise InputError(f"--backend {backend_name}: expected one of {', '.join(BACKENDS)}")
+    opts = serial_options or SerialOptions()
+    port = opts.port or protocol.port
+    if backend_name != "sim" and not port:
         raise InputError(
-            f"--backend {backend_name}: this version drives the simulated rig only (sim)"
+            f"--port: the {backend_name} backend needs a serial port (e.g. /dev/ttyUSB0)"
+        )
+    if backend_name == "uno32" and opts.uno32_mode not in ("c", "i", "d"):
+        raise InputError(f"--uno32-mode {opts.uno32_mode}: expected c, i or d")
+    if command_delay_ticks not in (None, 0, 1) or (command_delay_ticks and backend_name != "sim"):
+        raise InputError(
+            f"command_delay_ticks = {command_delay_ticks}: expected 0 or 1, on the sim backend"
         )
     model = resolve_model(protocol, backend_name)
     gains, L = design_controller(protocol, model)
     controller = MPCController(gains, L, protocol.controller.u_limit_V)
     refs = reference_arrays(protocol)
     run_dir = Path(out) if out is not None else default_run_dir(protocol)
-    rig = SimBackend(
-        protocol.rig, protocol.vessel, protocol.camera, protocol.loop_rate_hz, protocol.seed
-    )
+    board: Uno32Port | None = None
+    rig: Backend | None = None
+    if backend_name == "sim":
+        rig = SimBackend(
+            protocol.rig, protocol.vessel, protocol.camera, protocol.loop_rate_hz, protocol.seed
+        )
+        vessel_properties = rig.vessel.props.__dict__
+        if command_delay_ticks:
+            rig = CommandDelay(rig)
+    elif backend_name == "link":
+        rig = LinkBackend(
+            port,
+            protocol.rig,
+            protocol.loop_rate_hz,
+            timeout_s=opts.timeout_s,
+            handshake_timeout_s=opts.start_timeout_s,
+        )
+    else:
+        board = Uno32Port(
+            port,
+            reset_wait_s=opts.reset_wait_s,
+            timeout_s=opts.timeout_s,
+            start_timeout_s=opts.start_timeout_s,
+        )
+        if opts.uno32_mode != "c":
+            rig = Uno32Backend(board, len(refs.t_s), protocol.loop_rate_hz, opts.uno32_mode)
+    if backend_name != "sim":
+        vessel_properties = None
+    delay = rig.command_delay_ticks if rig is not None else 0
+    if backend_name == "sim" and command_delay_ticks:
+        delay = 1
+    if delay:
+        controller = DelayCompensatedMPC(controller)
+    cam = protocol.camera
+    record_video = cam.enabled and backend_name == "sim"
+    if cam.enabled and not record_video:
+        log.warning("backend %s: no camera source yet; the run has no video", backend_name)
     metadata = {
         "package_version": elps.__version__,
         "protocol_file": str(Path(protocol_path).resolve()),
         "protocol": resolved_config(protocol),
         "backend": backend_name,
+        "port": port if backend_name != "sim" else None,
+        "uno32_mode": opts.uno32_mode if backend_name == "uno32" else None,
+        "command_delay_ticks": delay,
         "seed": protocol.seed,
         "loop_rate_hz": protocol.loop_rate_hz,
         "n_ticks": len(refs.t_s),
@@ -161,20 +242,20 @@ def acquire(
             "L": L,
             "Q": gains.Q,
             "R": gains.R,
+            "runs_on": "board (compiled in)" if rig is None else "host",
         },
-        "vessel_properties": rig.vessel.props.__dict__,
-        "camera": protocol.camera.model_dump() if protocol.camera.enabled else None,
+        "vessel_properties": vessel_properties,
+        "camera": cam.model_dump() if record_video else None,
     }
     writer = RunWriter(
         run_dir,
         metadata,
         protocol.source_text,
         CONTROL_COLUMNS,
-        rig.truth_columns,
-        truth_transform=rig.truth_from_raw,
+        rig.truth_columns if rig is not None else (),
+        truth_transform=rig.truth_from_raw if rig is not None else None,
     )
     _copy_tables(protocol, run_dir)
-    cam = protocol.camera
     video = (
         VideoWriter(
             run_dir / "camera",
@@ -184,10 +265,20 @@ def acquire(
             cam.codec,
             segment_frames=max(1, round(cam.segment_s * cam.fps)),
         )
-        if cam.enabled
+        if record_video
         else None
     )
     log.info("run directory %s", run_dir)
+    if rig is None:
+        outcome = run_board_mpc(
+            refs,
+            board,
+            writer,
+            Hp=gains.Hp,
+            u_limit_V=protocol.controller.u_limit_V,
+            progress=progress,
+        )
+        return Acquisition(run_dir, outcome)
     outcome = run_protocol(
         refs,
         rig,
@@ -195,9 +286,11 @@ def acquire(
         writer,
         safety=protocol.safety,
         moving_average_samples=protocol.controller.moving_average_samples,
-        valve_toggle_mm=protocol.rig.valve_toggle_mm,
+        # the firmware's open-loop modes cannot switch the valve
+        valve_toggle_mm=math.inf if backend_name == "uno32" else protocol.rig.valve_toggle_mm,
         video=video,
         realtime=realtime,
         progress=progress,
+        command_delay_ticks=delay,
     )
     return Acquisition(run_dir, outcome)

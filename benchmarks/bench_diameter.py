@@ -3,13 +3,16 @@ synthetic frames, and the real artery video against VasoTracker 2.
 
 Prints four tables:
 
-1. speed: in-memory tracking of 640x480 simulated frames (frames/s, default settings), and
-   decoding separately (HuffYUV camera folder written by elps.video; the real multi-page TIFF);
+1. speed: in-memory tracking of 640x480 simulated frames (default settings), and decoding
+   separately (a HuffYUV camera folder written by elps.video; the real multi-page TIFF), in
+   frames per wall-clock second and per CPU second of the process (best of a few runs; on a
+   shared machine the CPU rate moves less with other load);
 2. accuracy on simulated frames (elps.acquisition.camera.render_frame, known diameters)
-   across noise, blur and drift levels: outer / inner RMS error and bias, pixels;
+   across noise, blur and drift levels (the drift's full +-amplitude swept): outer / inner
+   RMS error, bias and worst error, pixels;
 3. hard synthetic frames: render_frame output with a dissection pin lying near the wall,
    air bubbles on and inside the wall, and focus drift (extra blur rising over the sequence),
-   each alone and all together: outer / inner RMS error, pixels;
+   each alone and all together: outer / inner RMS error, pixels, and speed;
 4. the real artery video (../shared/data/vasotracker_artery, or $ELPS_SHARED_DATA) against
    VasoTracker 2's own output on the same frames: median outer / inner diameter, the
    constriction's timing and depth, the inner diameter at full constriction.
@@ -188,8 +191,8 @@ def _errors(table: pd.DataFrame, outer_px: np.ndarray, inner_px: np.ndarray) -> 
 
 
 def _best_rate(run, n_frames: int, repeats: int = 5) -> tuple[float, float]:
-    """(frames per wall-clock second, frames per CPU second), best of ``repeats`` runs: the
-    machine is shared, and the best run is the one least slowed by other processes."""
+    """(frames per wall-clock second, frames per CPU second of all the process's threads),
+    best of ``repeats`` runs: on a shared machine that is the run least slowed by others."""
     wall = cpu = np.inf
     for _ in range(repeats):
         start, start_cpu = time.perf_counter(), time.process_time()
@@ -233,8 +236,8 @@ ACCURACY_CASES = {
     "blur 0": {"blur_sigma_px": 0.0},
     "blur 2.5": {"blur_sigma_px": 2.5},
     "blur 4": {"blur_sigma_px": 4.0},
+    "drift 30 um/min": {"drift_um_per_min": 30.0},
     "drift 60 um/min": {"drift_um_per_min": 60.0},
-    "drift 600 um/min": {"drift_um_per_min": 600.0},
     "vertical vessel": {"vessel_axis": "vertical"},
     "illumination gradient 0.5": {"illumination_gradient": 0.5},
     "no lumen texture": {"lumen_texture": 0.0},
@@ -250,7 +253,8 @@ def bench_accuracy(n_frames: int) -> pd.DataFrame:
     rows = {}
     for name, overrides in ACCURACY_CASES.items():
         config = CameraConfig(**overrides)
-        frames, outer_px, inner_px, _ = sequence(n_frames, config, seed=1)
+        # 10 s between frames: 60 frames sweep the drift's whole 600 s period.
+        frames, outer_px, inner_px, _ = sequence(n_frames, config, seed=1, frame_interval_s=10.0)
         rows[name] = _errors(track_frames(frames), outer_px, inner_px)
     return pd.DataFrame(rows).T
 
@@ -268,10 +272,9 @@ def bench_hard(n_frames: int) -> pd.DataFrame:
     for name, options in cases.items():
         cfg = CameraConfig(vessel_axis="vertical") if options.pop("vertical", False) else config
         frames, outer_px, inner_px = hard_frames(n_frames, cfg, seed=2, **options)
-        start = time.perf_counter()
-        table = track_frames(frames)
-        fps = n_frames / (time.perf_counter() - start)
-        rows[name] = {**_errors(table, outer_px, inner_px), "frames_per_s": fps}
+        wall, cpu = _best_rate(lambda f=frames: track_frames(f), n_frames, 3)
+        errors = _errors(track_frames(frames), outer_px, inner_px)
+        rows[name] = {**errors, "frames_per_s": wall, "frames_per_cpu_s": cpu}
     return pd.DataFrame(rows).T
 
 

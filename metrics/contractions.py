@@ -89,6 +89,12 @@ _MAD_TO_SIGMA = 1.4826
 _MIN_PROMINENCE_FRACTION = 0.005
 """Floor of the automatic threshold, as a fraction of the median diameter (noise-free data)."""
 
+_FIT_FRACTION = 0.2
+"""End-systole fit window: where the smoothed trace is within this fraction of the depth."""
+
+_ONSET_FRACTION = 0.3
+"""Onset and end fits reach this fraction of the depth into the contraction / relaxation."""
+
 _NL_PER_UM2_MM = 1e-3
 """nL in a cylinder of 1 um^2 cross-section and 1 mm length (1e-12 m^2 x 1e-3 m = 1e-15 m^3)."""
 
@@ -107,9 +113,7 @@ def _as_trace(diameter_um: object, time_s: object) -> tuple[np.ndarray, np.ndarr
     if t.ndim != 1:
         raise InputError(f"time_s: expected a 1-D array, got shape {t.shape}")
     if t.size != d.size:
-        raise InputError(
-            f"time_s: expected one time per diameter sample ({d.size}), got {t.size}"
-        )
+        raise InputError(f"time_s: expected one time per diameter sample ({d.size}), got {t.size}")
     if not np.all(np.isfinite(t)):
         raise InputError("time_s: expected finite times (NaN or inf found)")
     if np.any(np.diff(t) <= 0):
@@ -153,27 +157,15 @@ def _window(duration_s: float, dt: float, polyorder: int) -> int:
     return max(n, polyorder + 2 + (polyorder + 1) % 2)
 
 
-def _vertex(s: np.ndarray, i: int) -> tuple[float, float]:
-    """Sub-sample position and value of an extremum at sample i (parabola through 3)."""
-    if i <= 0 or i >= s.size - 1:
-        return float(i), float(s[i])
-    a, b, c = s[i - 1], s[i], s[i + 1]
-    curvature = a - 2 * b + c
-    if curvature == 0:
-        return float(i), float(b)
-    offset = 0.5 * (a - c) / curvature
-    return i + offset, float(b - 0.25 * (a - c) * offset)
-
-
-def _crossing(s: np.ndarray, start: int, stop: int, level: float, step: int) -> float:
-    """Fractional index of the first crossing of ``level`` from ``start`` towards ``stop``
-    (step +1 or -1), by linear interpolation; NaN when it is not crossed."""
+def _crossing(s: np.ndarray, start: int, stop: int, level: float) -> float:
+    """Fractional index of the first sample at or above ``level`` walking from ``start`` to
+    ``stop`` (either direction), interpolated linearly from the sample before; NaN if none."""
+    step = 1 if stop >= start else -1
     idx = np.arange(start, stop + step, step)
-    above = s[idx] >= level
-    k = np.flatnonzero(above)
+    k = np.flatnonzero(s[idx] >= level)
     if k.size == 0:
         return math.nan
-    j = k[0]
+    j = int(k[0])
     if j == 0:
         return float(idx[0])
     i0, i1 = idx[j - 1], idx[j]
@@ -189,57 +181,119 @@ def _local_max_before(ds: np.ndarray, lo: int, m: int) -> int | None:
     return lo + int(rising[-1]) + 1
 
 
-def _local_max_after(ds: np.ndarray, m: int, hi: int, last: int) -> int | None:
-    """Walk forward from m while the trace rises; the local maximum reached, or None when the
-    walk hits the segment end (``last``) without one."""
-    falling = np.flatnonzero(ds[m:hi] <= 0)
-    if falling.size == 0:
-        return None if hi == last else hi
-    return m + int(falling[0])
+def _kink_sse(
+    x: np.ndarray, y: np.ndarray, x0: np.ndarray, kind: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Residual sum of squares and c0 of the kink model (see ``_kink_fit``) for each x0."""
+    u = x[None, :] - x0[:, None]
+    before = u < 0
+    zero = np.zeros_like(u)
+    cols = [np.ones_like(u), np.where(before, u * u, zero), np.where(before, zero, u * u)]
+    if kind == "smooth":
+        cols.append(u)
+    elif kind == "corner":
+        cols += [np.where(before, u, zero), np.where(before, zero, u)]
+    design = np.stack(cols, axis=-1)
+    gram = np.einsum("kni,knj->kij", design, design)
+    rhs = np.einsum("kni,n->ki", design, y)
+    coef = np.linalg.solve(gram, rhs[..., None])[..., 0]
+    sse = np.sum((np.einsum("kni,ki->kn", design, coef) - y) ** 2, axis=1)
+    return sse, coef[:, 0]
+
+
+def _kink_fit(y: np.ndarray, a: int, b: int, guess: int, kind: str) -> tuple[float, float]:
+    """Least-squares fit of y[a..b] by two quadratics that meet at x0 (index units):
+
+        y = c0 + c1 (x - x0) + p (x - x0)^2   for x < x0,
+        y = c0 + c2 (x - x0) + q (x - x0)^2   for x >= x0,
+
+    the value continuous and the curvature free to jump at x0. ``kind``: "vertex",
+    c1 = c2 = 0 (an extremum whose two sides curve differently: end-systole); "smooth",
+    c1 = c2 (a contraction starting from a diastolic plateau); "corner", the slope free to
+    jump too (a contraction that interrupts a relaxation). The model is linear for fixed x0;
+    x0 is searched over the samples, then to 1/20 sample within one of the best. Returns
+    (x0, c0); with too few samples, (guess, NaN).
+    """
+    x = np.arange(a, b + 1, dtype=float)
+    yy = y[a : b + 1]
+    if x.size < 8:
+        return float(guess), math.nan
+    candidates = x[2:-2]
+    best = candidates[int(np.argmin(_kink_sse(x, yy, candidates, kind)[0]))]
+    fine = np.clip(best + np.linspace(-1, 1, 41), candidates[0], candidates[-1])
+    sse, c0 = _kink_sse(x, yy, fine, kind)
+    k = int(np.argmin(sse))
+    return float(fine[k]), float(c0[k])
 
 
 def _segment_contractions(
+    v: np.ndarray,
     s: np.ndarray,
     t0: float,
     dt: float,
     threshold_um: float,
+    window: int,
     baseline_window: int,
     relaxed_fraction: float,
     length_mm: float | None,
 ) -> list[dict]:
-    minima, _ = find_peaks(-s, prominence=threshold_um)
-    if minima.size == 0:
-        return []
+    """Contractions of one gap-free segment: ``v`` the samples on the grid, ``s`` smoothed."""
+    minima = [int(m) for m in find_peaks(-s, prominence=threshold_um)[0]]
     ds = np.diff(s)
     last = s.size - 1
     baseline = uniform_filter1d(
         maximum_filter1d(s, baseline_window, mode="nearest"), baseline_window, mode="nearest"
     )
-    rows = []
+    systoles = []
     for k, i in enumerate(minima):
-        lo = int(minima[k - 1]) if k > 0 else 0
-        hi = int(minima[k + 1]) if k + 1 < minima.size else last
-        i_min, esd = _vertex(s, int(i))
-        # onset: from the half-amplitude point of the falling flank back to the local maximum
-        half_fall = 0.5 * (s[lo : i + 1].max() + esd)
-        m = _crossing(s, int(i), lo, half_fall, -1)
-        j_start = _local_max_before(ds, lo, int(math.floor(m)))
-        i_start, edd = _vertex(s, j_start) if j_start is not None else (math.nan, math.nan)
-        # end of relaxation: from the half-recovery point forward to the local maximum
-        half_rise = 0.5 * (s[i : hi + 1].max() + esd)
-        m = _crossing(s, int(i), hi, half_rise, +1)
-        j_end = _local_max_after(ds, int(math.ceil(m)), hi, last)
-        i_end, d_end = _vertex(s, j_end) if j_end is not None else (math.nan, math.nan)
+        lo = minima[k - 1] if k > 0 else 0
+        hi = minima[k + 1] if k + 1 < len(minima) else last
+        depth = s[lo : i + 1].max() - s[i]
+        # end-systole: vertex fit where the smoothed trace is within a fraction of its depth
+        a = min(i - window // 2, math.ceil(_crossing(s, i, lo, s[i] + _FIT_FRACTION * depth)))
+        b = max(i + window // 2, math.floor(_crossing(s, i, hi, s[i] + _FIT_FRACTION * depth)))
+        i_min, esd = _kink_fit(v, max(a, lo), min(b, hi), i, "vertex")
+        if not math.isfinite(esd):
+            i_min, esd = float(i), float(s[i])
+        # end-diastole, first guess: walk back from the half-depth point to the local maximum
+        m = math.floor(_crossing(s, i, lo, esd + depth / 2))
+        systoles.append((lo, i, i_min, esd, depth, _local_max_before(ds, lo, m)))
+    rows = []
+    previous_end = 0
+    interrupted = []
+    for k, (lo, i, i_min, esd, depth, j_start) in enumerate(systoles):
+        if j_start is None:
+            i_start = edd = math.nan
+        else:
+            # onset: fit the start of the fall, from the diastolic side down to a fraction of
+            # the depth; after a relaxation that finished it gives way smoothly (a plateau),
+            # a contraction that interrupts a relaxation starts at a corner
+            kind = "corner" if k > 0 and k - 1 in interrupted else "smooth"
+            rise = s[j_start] - s[lo : j_start + 1].min()
+            a = math.ceil(_crossing(-s, j_start, lo, -(s[j_start] - _ONSET_FRACTION * rise)))
+            a = max(j_start - 2 * window, a if math.isfinite(a) else lo)
+            b = math.floor(_crossing(-s, j_start, i, -(s[j_start] - _ONSET_FRACTION * depth)))
+            i_start, edd = _kink_fit(v, a, b, j_start, kind)
+            if not math.isfinite(edd):
+                i_start, edd = float(j_start), float(s[j_start])
+            j_fit = min(max(round(i_start), lo), i)
+            if kind == "smooth" and j_fit - window >= previous_end:  # a diastolic plateau
+                edd = float(s[j_fit - window : j_fit + 1].mean())
+        # end of relaxation: recovered to within relaxed_fraction of the depth below baseline,
+        # before the next onset (else interrupted: it ends where the next one starts)
+        stop = systoles[k + 1][5] if k + 1 < len(systoles) else None
+        stop = stop if stop is not None else last
+        recovered = (s[i : stop + 1] - esd) / np.maximum(baseline[i : stop + 1] - esd, threshold_um)
+        i_end = i + _crossing(recovered, 0, stop - i, 1 - relaxed_fraction)
+        relaxed = math.isfinite(i_end)
+        if not relaxed and k + 1 < len(systoles):
+            interrupted.append(k)
+        previous_end = math.ceil(i_end) if relaxed else stop
         amplitude = edd - esd
         i_half = (
-            _crossing(s, int(i), j_end if j_end is not None else last, esd + amplitude / 2, +1)
+            _crossing(s, i, math.floor(i_end) if relaxed else stop, esd + amplitude / 2)
             if amplitude > 0
             else math.nan
-        )
-        complete = bool(
-            j_start is not None
-            and j_end is not None
-            and baseline[j_end] - d_end <= relaxed_fraction * (baseline[j_end] - esd)
         )
         rows.append(
             {
@@ -258,9 +312,12 @@ def _segment_contractions(
                 "contraction_time": dt * (i_min - i_start),
                 "relaxation_time": dt * (i_end - i_min),
                 "half_relaxation_time": dt * (i_half - i_min),
-                "complete": complete,
+                "complete": bool(relaxed and j_start is not None),
             }
         )
+    for k in interrupted:  # a relaxation cut short ends where the next contraction starts
+        rows[k]["t_end"] = rows[k + 1]["t_start"]
+        rows[k]["relaxation_time"] = rows[k]["t_end"] - rows[k]["t_min"]
     return rows
 
 
@@ -281,7 +338,7 @@ def find_contractions(
     time_s: Sequence[float] | np.ndarray,
     *,
     length_mm: float | None = None,
-    smoothing_s: float = 0.4,
+    smoothing_s: float = 0.5,
     min_amplitude_um: float | None = None,
     noise_factor: float = 5.0,
     baseline_window_s: float = 30.0,
@@ -331,14 +388,14 @@ def find_contractions(
     polyorder = 2
     dt, segments = _segments(d, t, max_gap_s)
     window = _window(smoothing_s, dt, polyorder)
-    smoothed = [(t0, savgol_filter(v, window, polyorder)) for t0, v in segments if v.size > window]
+    smoothed = [
+        (t0, v, savgol_filter(v, window, polyorder)) for t0, v in segments if v.size > window
+    ]
     if not smoothed:
         raise InputError(
             f"diameter_um: no gap-free stretch longer than smoothing_s = {smoothing_s} s"
         )
-    residual = np.concatenate(
-        [v - savgol_filter(v, window, polyorder) for _, v in segments if v.size > window]
-    )
+    residual = np.concatenate([v - s for _, v, s in smoothed])
     sigma = noise_sigma_um(residual, window, polyorder)
     threshold = (
         min_amplitude_um
@@ -348,9 +405,9 @@ def find_contractions(
     baseline_window = max(1, round(baseline_window_s / dt))
     rows = [
         row
-        for t0, s in smoothed
+        for t0, v, s in smoothed
         for row in _segment_contractions(
-            s, t0, dt, threshold, baseline_window, relaxed_fraction, length_mm
+            v, s, t0, dt, threshold, window, baseline_window, relaxed_fraction, length_mm
         )
     ]
     table = pd.DataFrame(rows, columns=list(COLUMNS))
@@ -360,3 +417,174 @@ def find_contractions(
         "%d contractions (noise sigma %.2f um, threshold %.2f um)", len(table), sigma, threshold
     )
     return table
+
+
+def _diameter_stats(diameter_um: np.ndarray, time_s: np.ndarray | None) -> tuple[float, ...]:
+    """(mean, max, min) of the finite diameters; the mean time-weighted when times are given."""
+    ok = np.isfinite(diameter_um)
+    if not ok.any():
+        return math.nan, math.nan, math.nan
+    d = diameter_um[ok]
+    if time_s is not None and d.size > 1:
+        t = time_s[ok]
+        mean = float(np.trapezoid(d, t) / (t[-1] - t[0]))
+    else:
+        mean = float(d.mean())
+    return mean, float(d.max()), float(d.min())
+
+
+def summarize(
+    contractions: pd.DataFrame,
+    duration_s: float,
+    *,
+    diameter_um: Sequence[float] | np.ndarray | None = None,
+    time_s: Sequence[float] | np.ndarray | None = None,
+    passive_diameter_um: float | None = None,
+) -> dict[str, float]:
+    """Per-window (or per-stage) figures from ``find_contractions``'s rows for that window.
+
+    Parameters
+    ----------
+    contractions : the contractions of the window (columns ``COLUMNS``).
+    duration_s : the window's length, s.
+    diameter_um, time_s : (N,) the window's diameter trace (um) and, optionally, its times
+        (s; the mean diameter is then time-weighted, for uneven sampling).
+    passive_diameter_um : the passive (Ca-free) diameter, um, for the tone.
+
+    Returns
+    -------
+    dict with the keys of ``SUMMARY_UNITS``: ``frequency`` = contractions whose onset was seen
+    (finite ``t_start``) per minute; ``EF``, ``EDD``, ``ESD``, ``amplitude``, ``stroke_volume``
+    and ``contraction_time`` the means over contractions where they are finite;
+    ``relaxation_time`` and ``half_relaxation_time`` the means over complete contractions;
+    ``FPF`` = EF x frequency (fractional pump flow, per min; 0 when there is no contraction);
+    ``D_mean``, ``D_max``, ``D_min`` of the trace (NaN without one); ``tone`` = 1 - EDD /
+    passive diameter, with the mean diameter standing in for EDD when nothing contracted
+    (NaN without a passive diameter); counts ``n_contractions``, ``n_complete``,
+    ``n_incomplete``.
+    """
+    if not isinstance(contractions, pd.DataFrame) or not set(COLUMNS) <= set(contractions):
+        raise InputError(
+            f"contractions: expected the DataFrame of find_contractions (columns {list(COLUMNS)})"
+        )
+    duration_s = _positive("duration_s", duration_s)
+    if passive_diameter_um is not None:
+        passive_diameter_um = _positive("passive_diameter_um", passive_diameter_um)
+    d_stats: tuple[float, ...] = (math.nan, math.nan, math.nan)
+    if diameter_um is not None:
+        d = np.asarray(diameter_um, dtype=float)
+        t = None
+        if time_s is not None:
+            d, t = _as_trace(d, time_s)
+        elif d.ndim != 1:
+            raise InputError(f"diameter_um: expected a 1-D array, got shape {d.shape}")
+        d_stats = _diameter_stats(d, t)
+    c = contractions
+    complete = c["complete"].to_numpy(dtype=bool)
+    n_onsets = int(np.isfinite(c["t_start"].to_numpy(dtype=float)).sum())
+    frequency = n_onsets / duration_s * 60.0
+
+    def mean(column: str, rows: np.ndarray | slice = slice(None)) -> float:
+        values = c[column].to_numpy(dtype=float)[rows]
+        values = values[np.isfinite(values)]
+        return float(values.mean()) if values.size else math.nan
+
+    ef = mean("EF")
+    edd = mean("EDD")
+    diastolic = edd if math.isfinite(edd) else d_stats[0]
+    return {
+        "duration_s": duration_s,
+        "n_contractions": len(c),
+        "n_complete": int(complete.sum()),
+        "n_incomplete": int((~complete).sum()),
+        "frequency": frequency,
+        "EF": ef,
+        "FPF": ef * frequency if n_onsets else 0.0,
+        "EDD": edd,
+        "ESD": mean("ESD"),
+        "amplitude": mean("amplitude"),
+        "stroke_volume": mean("stroke_volume"),
+        "contraction_time": mean("contraction_time"),
+        "relaxation_time": mean("relaxation_time", complete),
+        "half_relaxation_time": mean("half_relaxation_time", complete),
+        "D_mean": d_stats[0],
+        "D_max": d_stats[1],
+        "D_min": d_stats[2],
+        "passive_diameter": passive_diameter_um if passive_diameter_um is not None else math.nan,
+        "tone": 1 - diastolic / passive_diameter_um if passive_diameter_um else math.nan,
+    }
+
+
+def summarize_stages(
+    diameter_um: Sequence[float] | np.ndarray,
+    time_s: Sequence[float] | np.ndarray,
+    stage_index: Sequence[float] | np.ndarray,
+    stage_names: Sequence[str],
+    *,
+    passive_stage: str | None = None,
+    passive_diameter_um: float | None = None,
+    **detection: float | None,
+) -> pd.DataFrame:
+    """A Table 2-style summary: one row per protocol stage, columns ``SUMMARY_UNITS``.
+
+    Contractions are detected once over the whole trace (``find_contractions`` with the
+    ``detection`` keywords, e.g. ``length_mm``), then each belongs to the stage of its onset
+    (of its minimum when the onset was not seen). A stage lasts from its first sample to its
+    last plus one median sampling interval.
+
+    Parameters
+    ----------
+    diameter_um, time_s : (N,) the trace, um and s.
+    stage_index : (N,) stage of each sample (an index into ``stage_names``).
+    stage_names : names of the stages, by index.
+    passive_stage : name of a Ca-free stage whose mean diameter is the passive diameter.
+    passive_diameter_um : the passive diameter, um (instead of ``passive_stage``).
+
+    Returns
+    -------
+    DataFrame indexed by stage name (index name ``stage``), stages in order of appearance;
+    ``.attrs["units"]`` gives the units and ``.attrs["contractions"]`` the contraction table.
+    """
+    d, t = _as_trace(diameter_um, time_s)
+    try:
+        stages = np.asarray(stage_index, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("stage_index: expected a 1-D array of stage indices") from None
+    if stages.shape != d.shape:
+        raise InputError(f"stage_index: expected shape {d.shape}, got {stages.shape}")
+    names = list(stage_names)
+    present = pd.unique(stages[np.isfinite(stages)])
+    bad = [s for s in present if s != int(s) or not 0 <= s < len(names)]
+    if bad:
+        raise InputError(
+            f"stage_index: {bad[0]} is not an index into stage_names ({len(names)} names)"
+        )
+    if passive_stage is not None and passive_diameter_um is not None:
+        raise InputError("passive_stage, passive_diameter_um: give one of them, not both")
+    if passive_stage is not None:
+        if passive_stage not in names:
+            raise InputError(f"passive_stage: {passive_stage!r} is not one of {names}")
+        in_passive = stages == names.index(passive_stage)
+        if not in_passive.any():
+            raise InputError(f"passive_stage: no samples in stage {passive_stage!r}")
+        passive_diameter_um = _diameter_stats(d[in_passive], t[in_passive])[0]
+    table = find_contractions(d, t, **detection)
+    onset = table["t_start"].where(np.isfinite(table["t_start"]), table["t_min"]).to_numpy()
+    sample = np.clip(np.searchsorted(t, onset, side="right") - 1, 0, t.size - 1)
+    of_stage = stages[sample]
+    dt = float(np.median(np.diff(t)))
+    rows = {}
+    for s in present:
+        mask = stages == s
+        duration = float(t[mask][-1] - t[mask][0] + dt)
+        rows[names[int(s)]] = summarize(
+            table[of_stage == s],
+            duration,
+            diameter_um=d[mask],
+            time_s=t[mask],
+            passive_diameter_um=passive_diameter_um,
+        )
+    out = pd.DataFrame.from_dict(rows, orient="index")
+    out.index.name = "stage"
+    out.attrs.update(units=dict(SUMMARY_UNITS), contractions=table)
+    return out

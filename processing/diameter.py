@@ -6,25 +6,31 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
    inside the region of interest, are each averaged along the axis into one intensity
    profile across the vessel. The axis is the one given, or the one :func:`detect_axis`
    finds on the first frame.
-2. Coarse vessel. On each line, the strongest bright-to-dark edge left of the strongest
-   dark-to-bright edge of a Gaussian-derivative profile (``edge_sigma_px``); the medians of
-   these over the lines set each frame's search windows, so a minority of lines that cross a
-   pin or a bubble does not move them.
-3. Outer edges. In each window (the coarse edge, widened by ``search_fraction`` of the coarse
-   diameter, to the coarse centre) the outermost falling (left) / rising (right) gradient
-   extremum that reaches ``edge_fraction`` of the window's strongest, refined to sub-pixel
-   position by a parabola through the three samples around it. For a blurred step this is
-   where the profile crosses half-way between background and wall: the edge itself.
+2. Coarse vessel. On each line, the strongest bright-to-dark edge at least
+   ``min_diameter_px`` left of the strongest dark-to-bright edge of a Gaussian-derivative
+   profile (``edge_sigma_px``). For each wall, the lines that agree with the most other lines
+   (within ``coarse_tolerance_fraction`` of the profile) are the vessel's: lines that cross a
+   pin or a bubble lie elsewhere, and at a different place on each line. A least-squares
+   line through the agreeing lines' edges along the axis gives every line a coarse edge.
+3. Outer edges. Within ``search_fraction`` of the coarse diameter (at least
+   ``min_search_px``) of each coarse edge, the outermost falling (low side) / rising (high
+   side) derivative extremum that reaches ``edge_fraction`` of the window's strongest,
+   refined to sub-pixel position by the vertex of the parabola through the three samples
+   around it. For a blurred step this is where the profile crosses half-way from background
+   to wall: the edge itself, at any blur. Lines whose two outer edges differ in contrast by
+   more than ``min_edge_balance`` allows are dropped (a wall out of view).
 4. Inner edges. Walking out from each line's centre, the first sample darker than the
    lumen (median grey of the central quarter on that side) by ``inner_level_fraction`` of the
    lumen-to-wall contrast; then the nearest rising-gradient peak within ``inner_refine_px``,
    parabola-refined.
-5. Robust combination. Per frame, a Theil-Sen line through the per-line diameters along the
-   axis (a tapering vessel is not an outlier); lines further than ``outlier_mad`` robust
-   sigmas from it are rejected; the inliers, moved along that line to the middle of the
-   scanned length, are averaged. The tilt of the vessel, from a least-squares line through
-   the inlier centres, turns widths measured across the scan lines into diameters
-   perpendicular to the vessel (divided by sqrt(1 + slope^2)).
+5. Robust combination. Per frame, Siegel's repeated-median line through the per-line
+   diameters along the axis (a tapering vessel is not an outlier; up to half of the lines
+   may be wrong); lines further than ``outlier_mad`` robust sigmas from it are rejected; the
+   inliers, moved along that line to the middle of the scanned length, are averaged. The
+   tilt of the vessel, from a least-squares line through the inlier centres, turns widths
+   measured across the scan lines into diameters perpendicular to the vessel (divided by
+   sqrt(1 + slope^2)). Too few agreeing lines (``min_line_fraction``) or too faint edges
+   (``min_edge_snr``) give NaN.
 6. Temporal consistency. A frame whose diameter departs from both neighbours, in the same
    direction, by more than ``jump_mad`` robust sigmas of the frame-to-frame change is a
    jump: flagged with its confidence halved (``jumps="flag"``) or set to NaN
@@ -48,6 +54,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from elps import video
 from elps.errors import InputError
@@ -91,8 +98,12 @@ class TrackerSettings:
         used for inner edges), pixels.
     edge_fraction: an outer-edge extremum counts if it reaches this fraction of the strongest
         one in its window.
-    search_fraction: outer search windows reach this fraction of the coarse diameter beyond
-        the coarse edges.
+    search_fraction: outer search windows reach this fraction of the coarse diameter either
+        side of the coarse edges ...
+    min_search_px: ... and at least this many pixels.
+    coarse_tolerance_fraction: lines whose coarse edges lie within this fraction of the
+        profile's length of each other agree.
+    min_diameter_px: narrowest vessel looked for (a pin is narrower), pixels.
     inner_level_fraction: fraction of the lumen-to-wall contrast below the lumen that marks
         the wall when walking out from the centre.
     inner_refine_px: radius of the search for the rising-gradient peak of an inner edge.
@@ -136,6 +147,7 @@ class TrackerSettings:
             "band_px",
             "edge_sigma_px",
             "search_fraction",
+            "min_search_px",
             "coarse_tolerance_fraction",
             "min_diameter_px",
             "inner_refine_px",
@@ -158,6 +170,9 @@ class TrackerSettings:
             value = getattr(self, name)
             if not (np.isscalar(value) and 0 < value <= 1):
                 raise InputError(f"TrackerSettings.{name}: expected in (0, 1], got {value!r}")
+        for name in ("band_px", "inner_refine_px", "smooth_frames"):
+            if not isinstance(getattr(self, name), int | np.integer):
+                raise InputError(f"TrackerSettings.{name}: expected an integer")
         for name in ("min_wall_px", "smooth_frames"):
             value = getattr(self, name)
             if not (np.isscalar(value) and value >= 0):
@@ -319,7 +334,8 @@ def _band_profiles(frames: np.ndarray, geometry: ScanGeometry) -> np.ndarray:
             for i, start in enumerate(geometry.line_start_px):
                 cv2.transpose(frame[c0:c1, start : start + b], dst=bands[k, i])
     out = np.empty((n, n_lines, c1 - c0), np.float32)
-    np.multiply(bands.sum(axis=2, dtype=np.uint16), np.float32(1.0 / b), out=out, casting="unsafe")
+    total = bands.sum(axis=2, dtype=np.uint16 if b <= 257 else np.uint32)
+    np.multiply(total, np.float32(1.0 / b), out=out, casting="unsafe")
     return out
 
 
@@ -337,7 +353,7 @@ def _parabolic(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
 def _outermost_peak(
     strength: np.ndarray, lo: np.ndarray, hi: np.ndarray, fraction: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """First (lowest-index) local maximum of ``strength`` (n, L, U) in [lo, hi) (n, 1) that
+    """First (lowest-index) local maximum of ``strength`` (n, L, U) in [lo, hi) (n, L) that
     reaches ``fraction`` of the window's largest maximum (which must be > 0).
 
     Returns (sub-sample position, strength at the peak); NaN / 0 where there is none.
@@ -420,14 +436,14 @@ def _robust_trend(
     repeated-median line (:func:`_line_fit`) allows for a tapering vessel; values further
     than ``k_mad`` robust sigmas (1.4826 MAD of the residuals, at least ``floor``) from it are
     outliers. Returns (inlier mask (n, L), mean of the inliers moved along the line to the
-    mean position, residual sigma, inlier count).
+    mean position, residual sigma (not floored), inlier count).
     """
     slope, intercept = _line_fit(values, position)
     levelled = values - slope[:, None] * (position - position.mean())
     with np.errstate(invalid="ignore"):
         residual = np.abs(levelled - intercept[:, None])
-        spread = np.maximum(_MAD_TO_SIGMA * _nanmedian_rows(residual), floor)
-        inlier = residual <= k_mad * spread[:, None]
+        spread = _MAD_TO_SIGMA * _nanmedian_rows(residual)
+        inlier = residual <= k_mad * np.maximum(spread, floor)[:, None]
     count = inlier.sum(axis=1)
     with np.errstate(all="ignore"):
         mean = np.where(inlier, levelled, 0).sum(axis=1) / count
@@ -520,18 +536,6 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         outer_high - outer_low, line_pos, s.outlier_mad, s.min_spread_px
     )
 
-    # Step 5, tilt: least-squares line through the inlier centres.
-    centres = 0.5 * (outer_low + outer_high)
-    weight = outer_in.astype(np.float64)
-    with np.errstate(all="ignore"):
-        mean_pos = (weight * line_pos).sum(axis=1) / weight.sum(axis=1)
-        mean_centre = np.where(outer_in, centres, 0).sum(axis=1) / weight.sum(axis=1)
-        dy = np.where(outer_in, line_pos - mean_pos[:, None], 0)
-        dc = np.where(outer_in, centres - mean_centre[:, None], 0)
-        slope = (dy * dc).sum(axis=1) / (dy**2).sum(axis=1)
-    slope = np.where(np.isfinite(slope), slope, 0.0)
-    cos_tilt = 1.0 / np.sqrt(1.0 + slope**2)
-
     # Step 4, inner edges, on the crop [a0, b1) smoothed like the derivative.
     found = np.isfinite(outer_low) & np.isfinite(outer_high)
     smooth = _gaussian(profiles[..., a0:b1], s.edge_sigma_px, order=0)
@@ -558,6 +562,18 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     inner_in, inner_w, inner_spread, n_inner = _robust_trend(
         inner_high - inner_low, line_pos, s.outlier_mad, s.min_spread_px
     )
+
+    # Step 5, tilt: least-squares line through the inlier centres.
+    centres = 0.5 * (outer_low + outer_high)
+    weight = outer_in.astype(np.float64)
+    with np.errstate(all="ignore"):
+        mean_pos = (weight * line_pos).sum(axis=1) / weight.sum(axis=1)
+        mean_centre = np.where(outer_in, centres, 0).sum(axis=1) / weight.sum(axis=1)
+        dy = np.where(outer_in, line_pos - mean_pos[:, None], 0)
+        dc = np.where(outer_in, centres - mean_centre[:, None], 0)
+        slope = (dy * dc).sum(axis=1) / (dy**2).sum(axis=1)
+    slope = np.where(np.isfinite(slope), slope, 0.0)
+    cos_tilt = 1.0 / np.sqrt(1.0 + slope**2)
 
     # Confidence: outer-edge gradient over the derivative's noise; the profile noise is the
     # median absolute second difference (of a subsample, for speed), 1.4826 / sqrt(6) of it.
@@ -677,7 +693,14 @@ def _geometry(
         raise InputError(f"settings: expected a TrackerSettings, got {type(settings)}")
     if axis == "auto":
         axis = detect_axis(first)
-    return scan_geometry(first.shape, axis, roi, n_lines, settings.band_px)
+    geometry = scan_geometry(first.shape, axis, roi, n_lines, settings.band_px)
+    across = geometry.cross_stop_px - geometry.cross_start_px
+    if across < settings.min_diameter_px + 8:
+        raise InputError(
+            f"roi: {across} px across the vessel, expected more than "
+            f"TrackerSettings.min_diameter_px + 8 ({settings.min_diameter_px + 8:g})"
+        )
+    return geometry
 
 
 _DEFAULT = TrackerSettings()
@@ -844,8 +867,6 @@ def track_video(
     segments, decoded and tracked ``chunk_frames`` frames at a time so that memory stays
     bounded. ``progress``: show a tqdm bar (None: only when there is more than one chunk).
     Returns the table of :func:`track_frames`, frames numbered from 0 in video order."""
-    from tqdm.auto import tqdm
-
     total = frame_count(source)
     if total == 0 and Path(source).is_dir():
         raise InputError(f"{source}: holds no readable frame (expected video_0000.avi, ...)")

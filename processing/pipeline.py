@@ -1,0 +1,618 @@
+"""``process_run``: a run directory in, the processed tables out (``RUN_DIR/processed/``).
+
+Steps: read the run (:mod:`elps.processing.reader`), synchronise the device's and the
+camera's clocks onto host time (:mod:`elps.processing.sync`), measure the diameter in
+every frame (:mod:`elps.processing.diameter`, or the simulator's truth), align it with the
+control stream, estimate the instantaneous flow and shear stress, cut the run into windows
+and compute Eq. 9 flow, Eq. 11 shear stress, Re, Wo and the vessel's share of the drop
+(:mod:`elps.processing.flow`), fit trends (:mod:`elps.processing.fits`), and write:
+
+    RUN_DIR/processed/
+      frames.csv     one row per frame: times, diameters, tracking confidence
+      windows.csv    one row per window
+      fits.csv       one row per fit; fits.json the same with every detail
+      sync.json      clock fits, residuals, dropped frames; accuracy against the truth (sim)
+      columns.json   name, unit and meaning of every column of every table
+      processed.nc   NetCDF4 with groups frames, ticks, windows, fits
+
+docs/processing.md documents the formats and the methods.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import xarray as xr
+
+from elps.errors import InputError
+from elps.processing import fits as fitting
+from elps.processing.flow import (
+    WINDOW_UNITS,
+    Hydraulics,
+    dominant_frequency,
+    frame_means,
+    instantaneous_flow,
+    wall_shear_stress,
+    window_means,
+    window_peaks,
+    window_table,
+)
+from elps.processing.reader import RunData, read_run
+from elps.processing.sync import fit_clock, fit_frames, to_ticks
+from elps.rundir import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+DiameterSource = Literal["auto", "video", "truth", "none"]
+
+OUTPUT_DIR = "processed"
+NETCDF_NAME = "processed.nc"
+NETCDF_ENGINE = "netcdf4"
+"""xarray engine of processed.nc (NetCDF4 with groups; the netCDF4 package)."""
+
+
+@dataclass(frozen=True)
+class FitSpec:
+    """A trend fit to make on the windows table: column ``y`` against column ``x`` with
+    ``model``; ``stage``: one stage (index or name), ``None`` for all windows, or
+    ``"each"`` for every stage separately; ``exclude``: window numbers left out."""
+
+    y: str
+    x: str = "t_mid_s"
+    model: fitting.Model = "linear"
+    stage: int | str | None = "each"
+    exclude: tuple[int, ...] = ()
+
+
+DEFAULT_FITS = tuple(
+    FitSpec(y, model=model)
+    for y in ("Q_mean", "tau_w", "inner_diameter")
+    for model in ("linear", "exponential")
+)
+"""Linear and exponential fits of flow, shear stress and inner diameter against time, in
+every stage (the paper's Fig. 7 analysis)."""
+
+FRAME_UNITS = {
+    "frame_index": "1",
+    "video_index": "1",
+    "t_s": "s",
+    "t_camera_s": "s",
+    "t_arrival_s": "s",
+}
+TICK_UNITS = {
+    "tick": "1",
+    "t_s": "s",
+    "t_arrival_s": "s",
+    "stage": "1",
+    "dP_ref": "cmH2O",
+    "Pavg_ref": "cmH2O",
+    "dP": "cmH2O",
+    "Pavg": "cmH2O",
+    "p1": "cmH2O",
+    "p2": "cmH2O",
+    "x1": "mm",
+    "x2": "mm",
+    "valve": "1",
+    "inner_diameter": "um",
+    "outer_diameter": "um",
+    "Q_inst": "uL/min",
+    "tau_w_inst": "dyn/cm2",
+}
+
+DESCRIPTIONS = {
+    "frame_index": "camera frame counter (gaps: dropped frames)",
+    "video_index": "position of the frame in the stored video",
+    "t_s": "host time (synchronised): of the exposure for frames, of the reading for ticks",
+    "t_camera_s": "camera timestamp",
+    "t_arrival_s": "host time the record arrived",
+    "tick": "control tick index",
+    "stage": "protocol stage index",
+    "stage_name": "protocol stage name",
+    "inner_diameter": "inner (luminal) diameter",
+    "outer_diameter": "outer diameter",
+    "Q_inst": "instantaneous vessel flow: encoders minus compliance storage, smoothed",
+    "tau_w_inst": "instantaneous wall shear stress, Eq. 11 on Q_inst and the diameter",
+    "window": "window number",
+    "t_start_s": "window start, host time",
+    "t_end_s": "window end, host time",
+    "t_mid_s": "window middle, host time",
+    "duration_s": "window duration",
+    "n_ticks": "ticks (encoder increments) in the window",
+    "tick_start": "first tick row of the window",
+    "tick_stop": "tick row after the window's last increment (the next window's first)",
+    "n_frames": "frames exposed in the window",
+    "valve_switches": "valve switches within the window",
+    "dP": "P1 - P2, measured (window mean for windows)",
+    "Pavg": "(P1 + P2) / 2, measured (window mean for windows)",
+    "Q_eq9": "mean flow by Eq. 9",
+    "Q_storage": "flow into the side compliances and leaks",
+    "Q_mean": "mean vessel flow (Eq. 9 minus Q_storage, unless the correction is off)",
+    "Q_peak": "largest-magnitude Q_inst in the window",
+    "diameter_coverage": "fraction of the window's frames with a diameter",
+    "tau_w": "mean wall shear stress, Eq. 11 with Q_mean and the mean inner diameter",
+    "tau_w_peak": "largest-magnitude tau_w_inst in the window",
+    "Re": "Reynolds number 4 rho |Q| / (pi mu D)",
+    "Wo": "Womersley number (D/2) sqrt(2 pi f rho / mu), f in the attributes",
+    "vessel_share": "Poiseuille drop across the vessel over the measured dP",
+}
+
+
+@dataclass(frozen=True)
+class ProcessedRun:
+    """The processed tables of one run.
+
+    ``frames``: one row per frame that reached the disk (empty without a camera), columns
+    of :data:`FRAME_UNITS` plus the tracker's (:data:`elps.processing.diameter.COLUMNS_UNITS`)
+    and, for simulated runs, ``true_*``. ``ticks``: the control stream on the synchronised
+    clock with the aligned diameter and the instantaneous flow and shear (:data:`TICK_UNITS`).
+    ``windows``: :data:`elps.processing.flow.WINDOW_UNITS` plus ``true_*`` (sim). ``fits``:
+    the trend fits. ``sync``: clock fits and alignment accuracy. ``attrs``: settings,
+    sources and notes. ``units``: {table: {column: unit}}.
+    """
+
+    run_dir: Path
+    frames: pd.DataFrame
+    ticks: pd.DataFrame
+    windows: pd.DataFrame
+    fits: tuple[fitting.FitResult, ...]
+    sync: dict[str, Any]
+    attrs: dict[str, Any]
+    units: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    @property
+    def fits_table(self) -> pd.DataFrame:
+        """The fits as a table (:func:`elps.processing.fits.fits_table`)."""
+        return fitting.fits_table(self.fits)
+
+    def fit(self, y: str, model: str, selection: str | None = None) -> fitting.FitResult:
+        """The fit of ``y`` with ``model`` (and ``selection``, e.g. ``"stage ramp"``)."""
+        for r in self.fits:
+            if r.y == y and r.model == model and selection in (None, r.selection):
+                return r
+        raise InputError(f"no fit of {y!r} with model {model!r} ({selection or 'any'})")
+
+    def to_datatree(self) -> xr.DataTree:
+        """The tables as one xarray DataTree: groups ``frames`` (dim ``frame``), ``ticks``
+        (dim ``time``), ``windows`` (dim ``window``) and ``fits`` (dim ``fit``), units in each
+        variable's attrs, settings and the sync report as JSON in the root attrs."""
+        groups = {
+            "frames": _dataset(self.frames, "frame", self.units.get("frames", {})),
+            "ticks": _dataset(self.ticks, "time", self.units.get("ticks", {})),
+            "windows": _dataset(self.windows, "window", self.units.get("windows", {})),
+            "fits": _dataset(self.fits_table, "fit", {}),
+        }
+        root = xr.Dataset(
+            attrs={
+                "run_dir": str(self.run_dir),
+                "attrs": json.dumps(self.attrs, default=_json_default),
+                "sync": json.dumps(self.sync, default=_json_default),
+                "fits": json.dumps([f.as_dict() for f in self.fits], default=_json_default),
+            }
+        )
+        return xr.DataTree.from_dict({"/": root, **{f"/{k}": v for k, v in groups.items()}})
+
+    def write(self, out_dir: str | Path | None = None) -> Path:
+        """Write the outputs (module docstring) to ``out_dir`` (default RUN_DIR/processed)."""
+        out = Path(out_dir) if out_dir is not None else self.run_dir / OUTPUT_DIR
+        out.mkdir(parents=True, exist_ok=True)
+        self.frames.to_csv(out / "frames.csv", index=False)
+        self.windows.to_csv(out / "windows.csv", index=False)
+        self.fits_table.to_csv(out / "fits.csv", index=False)
+        write_json_atomic(out / "fits.json", [f.as_dict() for f in self.fits])
+        write_json_atomic(out / "sync.json", {**self.sync, "attrs": self.attrs})
+        write_json_atomic(
+            out / "columns.json",
+            {
+                table: [
+                    {"name": c, "unit": self.units.get(table, {}).get(c, ""),
+                     "description": DESCRIPTIONS.get(c.removeprefix("true_"), "")
+                     + (" (simulator truth)" if c.startswith("true_") else "")}
+                    for c in df.columns
+                ]
+                for table, df in (
+                    ("frames", self.frames), ("ticks", self.ticks), ("windows", self.windows)
+                )
+            },
+        )
+        tmp = out / (NETCDF_NAME + ".tmp")
+        self.to_datatree().to_netcdf(tmp, engine=NETCDF_ENGINE)
+        tmp.replace(out / NETCDF_NAME)
+        return out
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray | tuple):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _dataset(table: pd.DataFrame, dim: str, units: dict[str, str]) -> xr.Dataset:
+    data = {}
+    for name in table.columns:
+        values = table[name].to_numpy()
+        if values.dtype == bool:
+            values = values.astype(np.int8)
+        elif values.dtype == object:
+            values = values.astype(str)
+        data[name] = xr.Variable(dim, values, attrs={"units": units.get(name, "")})
+    return xr.Dataset(data)
+
+
+def open_processed(path: str | Path) -> xr.DataTree:
+    """Open ``processed.nc`` (or the ``processed/`` folder or the run directory holding it)."""
+    p = Path(path)
+    for candidate in (p, p / NETCDF_NAME, p / OUTPUT_DIR / NETCDF_NAME):
+        if candidate.is_file():
+            return xr.open_datatree(candidate, engine=NETCDF_ENGINE)
+    raise InputError(f"{p}: no {NETCDF_NAME} (run elps-process on the run directory first)")
+
+
+def _latencies(
+    run: RunData, device_latency_s: float | None, camera_latency_s: float | None, notes: list
+) -> tuple[float, float]:
+    if device_latency_s is None:
+        device_latency_s = float((run.protocol.get("rig") or {}).get("transport_latency_s", 0.0))
+    if camera_latency_s is None:
+        camera = run.metadata.get("camera") or {}
+        if "readout_latency_s" in camera:
+            camera_latency_s = float(camera["readout_latency_s"])
+        elif run.metadata.get("backend") == "sim":
+            from elps.acquisition.sim import FRAME_READOUT_S
+
+            camera_latency_s = FRAME_READOUT_S
+        else:
+            camera_latency_s = 0.0
+            if run.frames is not None:
+                notes.append("camera latency unknown: frame times are arrival-based (late)")
+    return device_latency_s, camera_latency_s
+
+
+def _error_stats(error_s: np.ndarray) -> dict[str, float]:
+    e = np.asarray(error_s, float)
+    e = e[np.isfinite(e)]
+    return {
+        "rms_s": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+        "max_abs_s": float(np.max(np.abs(e))) if e.size else float("nan"),
+        "mean_s": float(np.mean(e)) if e.size else float("nan"),
+    }
+
+
+def _frames_table(
+    run: RunData,
+    diameter: DiameterSource,
+    camera_latency_s: float,
+    tracker: dict[str, Any],
+    progress: bool,
+    sync_report: dict[str, Any],
+    notes: list[str],
+) -> tuple[pd.DataFrame, dict[str, str], str]:
+    """Per-frame table, its units and the diameter source actually used."""
+    frames = run.frames
+    if diameter == "video" and (frames is None or run.camera_dir is None):
+        raise InputError(f"{run.run_dir}: diameter='video' but the run has no readable video")
+    if frames is None or len(frames) < 2:
+        return pd.DataFrame(columns=list(FRAME_UNITS)), dict(FRAME_UNITS), "none"
+    fps = (run.metadata.get("camera") or {}).get("fps")
+    fsync = fit_frames(
+        frames["frame_index"].to_numpy(),
+        frames["t_camera_s"].to_numpy(),
+        frames["t_host_s"].to_numpy(),
+        latency_s=camera_latency_s,
+        fps=fps,
+    )
+    sync_report["camera_counter"] = fsync.counter.as_dict() if fsync.counter else None
+    sync_report["camera"] = fsync.camera.as_dict()
+    sync_report["dropped_frames"] = fsync.dropped_frames
+    table = pd.DataFrame(
+        {
+            "frame_index": frames["frame_index"].to_numpy().astype(np.int64),
+            "video_index": frames["video_index"].to_numpy().astype(np.int64),
+            "t_s": fsync.exposure_host_s(frames["frame_index"], frames["t_camera_s"]),
+            "t_camera_s": frames["t_camera_s"].to_numpy(),
+            "t_arrival_s": frames["t_host_s"].to_numpy(),
+        }
+    )
+    units = dict(FRAME_UNITS)
+    source = diameter
+    if diameter == "auto":
+        source = "video" if run.camera_dir is not None else "none"
+    if source == "video":
+        from elps.processing.diameter import COLUMNS_UNITS, track_video
+
+        um_per_px = run.um_per_px
+        if um_per_px is None:
+            notes.append("no camera calibration in the metadata: diameters in pixels")
+        tracked = track_video(
+            run.camera_dir,
+            um_per_px=um_per_px or 1.0,
+            progress=None if progress else False,
+            **tracker,
+        )
+        rows = tracked.reindex(table["video_index"].to_numpy())
+        for name in tracked.columns:
+            values = rows[name].to_numpy()
+            table[name] = values.astype(float) if values.dtype == object else values
+        units.update({k: ("px" if um_per_px is None and v == "um" else v)
+                      for k, v in COLUMNS_UNITS.items()})
+    if run.frame_truth is not None:
+        truth = run.frame_truth.set_index("frame_index")
+        matched = truth.reindex(table["frame_index"].to_numpy().astype(float))
+        table["true_t_s"] = matched["t_true_s"].to_numpy()
+        table["true_outer_diameter"] = matched["outer_diameter"].to_numpy()
+        table["true_inner_diameter"] = matched["inner_diameter"].to_numpy()
+        units.update(true_t_s="s", true_outer_diameter="um", true_inner_diameter="um")
+        sync_report["frame_error"] = _error_stats(table["t_s"] - table["true_t_s"])
+        if source == "truth":
+            table["outer_diameter"] = table["true_outer_diameter"]
+            table["inner_diameter"] = table["true_inner_diameter"]
+            units.update(outer_diameter="um", inner_diameter="um")
+    elif source == "truth":
+        raise InputError(f"{run.run_dir}: diameter='truth' but the run has no camera truth")
+    return table, units, source
+
+
+def process_run(
+    path: str | Path,
+    *,
+    window_s: float = 5.0,
+    min_fraction: float = 0.5,
+    diameter: DiameterSource = "auto",
+    fits: tuple[FitSpec, ...] = DEFAULT_FITS,
+    compliance_correction: bool = True,
+    inst_smoothing_s: float = 0.5,
+    womersley_frequency_hz: float | None = None,
+    device_latency_s: float | None = None,
+    camera_latency_s: float | None = None,
+    max_frame_gap_s: float = 0.25,
+    tracker: dict[str, Any] | None = None,
+    progress: bool = True,
+    write: bool = True,
+    out_dir: str | Path | None = None,
+) -> ProcessedRun:
+    """Process one run directory (module docstring); returns the tables, and writes them to
+    ``out_dir`` (default RUN_DIR/processed) unless ``write`` is False.
+
+    ``window_s``, ``min_fraction``: the windows (:func:`elps.processing.flow.stage_windows`).
+    ``diameter``: ``"video"`` (track the run's video), ``"truth"`` (the simulator's true
+    diameters: for checking the rest of the chain), ``"none"``, or ``"auto"``: the video
+    when there is one, else the simulator's per-tick truth when there is one (noted), else
+    none. ``fits``: trend fits to make (:data:`DEFAULT_FITS`). ``compliance_correction``:
+    subtract the compliance storage from Eq. 9. ``inst_smoothing_s``: span of the
+    instantaneous flow's derivative. ``womersley_frequency_hz``: the frequency of Wo
+    (default: the diameter's dominant frequency, the vessel's pumping). Latencies (s): the
+    fixed delays of the device link (default: the configured ``rig.transport_latency_s``)
+    and of the camera (default: ``camera.readout_latency_s`` of the metadata; the
+    simulator's readout for sim runs). ``max_frame_gap_s``: longest gap between frames
+    bridged when aligning the diameter with the ticks. ``tracker``: keyword arguments of
+    :func:`elps.processing.diameter.track_video` (``axis``, ``roi``, ``n_lines``,
+    ``settings``). ``progress``: show progress for long videos.
+    """
+    if diameter not in ("auto", "video", "truth", "none"):
+        raise InputError(
+            f"diameter: expected 'auto', 'video', 'truth' or 'none', got {diameter!r}"
+        )
+    run = read_run(path)
+    notes = list(run.notes)
+    device_latency_s, camera_latency_s = _latencies(
+        run, device_latency_s, camera_latency_s, notes
+    )
+    control = run.control
+    device = fit_clock(
+        control["t_device_s"].to_numpy(),
+        control["t_host_s"].to_numpy(),
+        name="device",
+        method="lower",
+        latency_s=device_latency_s,
+    )
+    sync_report: dict[str, Any] = {"device": device.as_dict()}
+    t_ticks = device.to_host(control["t_device_s"].to_numpy())
+    if run.truth is not None:
+        sync_report["tick_error"] = _error_stats(t_ticks - run.truth["t_true_s"].to_numpy())
+    frames, frame_units, source = _frames_table(
+        run, diameter, camera_latency_s, tracker or {}, progress, sync_report, notes
+    )
+    hydraulics = Hydraulics.from_protocol(run.protocol)
+    ticks = pd.DataFrame(
+        {
+            "tick": control["tick"].to_numpy().astype(np.int64),
+            "t_s": t_ticks,
+            "t_arrival_s": control["t_host_s"].to_numpy(),
+            **{
+                name: control[name].to_numpy()
+                for name in ("stage", "dP_ref", "Pavg_ref", "dP", "Pavg", "p1", "p2", "x1", "x2",
+                             "valve")
+                if name in control
+            },
+        }
+    )
+    ticks["stage"] = ticks["stage"].astype(np.int64)
+    diam = frames if source in ("video", "truth") else None
+    if diam is None and run.truth is not None and diameter in ("auto", "truth"):
+        source = "truth (per tick)"
+        notes.append("no video: diameters are the simulator's true ones (per tick)")
+        diam = pd.DataFrame(
+            {
+                "t_s": run.truth["t_true_s"].to_numpy(),
+                "inner_diameter": run.truth["inner_diameter"].to_numpy(),
+                "outer_diameter": run.truth["outer_diameter"].to_numpy(),
+            }
+        )
+    if diam is not None:
+        aligned = to_ticks(
+            diam["t_s"].to_numpy(),
+            diam[["inner_diameter", "outer_diameter"]].to_numpy(float),
+            t_ticks,
+            max_gap_s=max_frame_gap_s,
+        )
+        ticks["inner_diameter"], ticks["outer_diameter"] = aligned[:, 0], aligned[:, 1]
+    else:
+        ticks["inner_diameter"] = ticks["outer_diameter"] = np.nan
+    ticks["Q_inst"] = instantaneous_flow(
+        t_ticks, ticks["x1"], ticks["x2"], ticks["valve"], ticks["p1"], ticks["p2"],
+        hydraulics, smoothing_s=inst_smoothing_s, compliance=compliance_correction,
+    )
+    ticks["tau_w_inst"] = wall_shear_stress(
+        ticks["Q_inst"], ticks["inner_diameter"], hydraulics.viscosity_Pa_s
+    )
+    if womersley_frequency_hz is None:
+        womersley_frequency_hz = (
+            dominant_frequency(diam["t_s"].to_numpy(), diam["inner_diameter"].to_numpy())
+            if diam is not None
+            else float("nan")
+        )
+        wo_source = "dominant frequency of the inner diameter"
+    else:
+        wo_source = "given"
+    windows = window_table(
+        ticks,
+        hydraulics,
+        frames=diam,
+        window_s=window_s,
+        min_fraction=min_fraction,
+        stage_names=run.stage_names,
+        womersley_frequency_hz=womersley_frequency_hz,
+        compliance_correction=compliance_correction,
+    )
+    window_units = dict(WINDOW_UNITS)
+    tick_units = dict(TICK_UNITS)
+    accuracy: dict[str, Any] = {}
+    if run.truth is not None:
+        _add_truth(run, ticks, windows, frames, hydraulics, tick_units, window_units)
+        accuracy = truth_accuracy(ticks, windows)
+    results = tuple(_fits(windows, fits))
+    attrs = {
+        "run_dir": str(run.run_dir.resolve()),
+        "status": run.status,
+        "reason": str(run.metadata.get("reason") or ""),
+        "backend": str(run.metadata.get("backend")),
+        "seed": run.metadata.get("seed"),
+        "diameter_source": source,
+        "window_s": window_s,
+        "min_fraction": min_fraction,
+        "compliance_correction": compliance_correction,
+        "inst_smoothing_s": inst_smoothing_s,
+        "womersley_frequency_hz": womersley_frequency_hz,
+        "womersley_frequency_source": wo_source,
+        "device_latency_s": device_latency_s,
+        "camera_latency_s": camera_latency_s,
+        "hydraulics": hydraulics.__dict__,
+        "accuracy": accuracy,
+        "dropped_s": run.dropped_s,
+        "notes": notes,
+    }
+    for note in notes[len(run.notes):]:
+        log.warning("%s: %s", run.run_dir, note)
+    processed = ProcessedRun(
+        run_dir=run.run_dir,
+        frames=frames,
+        ticks=ticks,
+        windows=windows,
+        fits=results,
+        sync=sync_report,
+        attrs=attrs,
+        units={"frames": frame_units, "ticks": tick_units, "windows": window_units},
+    )
+    if write:
+        processed.write(out_dir)
+    return processed
+
+
+def _add_truth(
+    run: RunData,
+    ticks: pd.DataFrame,
+    windows: pd.DataFrame,
+    frames: pd.DataFrame,
+    hydraulics: Hydraulics,
+    tick_units: dict[str, str],
+    window_units: dict[str, str],
+) -> None:
+    """The simulator's truth beside the estimates: per tick and per window (``true_*``)."""
+    truth = run.truth
+    for name, unit in (("t_true_s", "s"), ("Q_vessel", "uL/min"), ("inner_diameter", "um"),
+                       ("outer_diameter", "um"), ("tau_w", "dyn/cm2"), ("vessel_share", "1")):
+        column = "true_t_s" if name == "t_true_s" else f"true_{name}"
+        ticks[column] = truth[name].to_numpy()
+        tick_units[column] = unit
+    win = windows[["tick_start", "tick_stop"]].rename(columns={"tick_start": "start",
+                                                               "tick_stop": "stop"})
+    windows["true_Q_mean"] = window_means(truth["Q_vessel"].to_numpy(), win)
+    windows["true_Q_peak"] = window_peaks(truth["Q_vessel"].to_numpy(), win)
+    if "true_inner_diameter" in frames and len(frames):
+        inner, _ = frame_means(frames["t_s"].to_numpy(), frames["true_inner_diameter"], windows)
+    else:
+        inner = window_means(truth["inner_diameter"].to_numpy(), win)
+    windows["true_inner_diameter"] = inner
+    windows["true_tau_w"] = wall_shear_stress(
+        windows["true_Q_mean"], inner, hydraulics.viscosity_Pa_s
+    )
+    windows["true_tau_w_peak"] = window_peaks(truth["tau_w"].to_numpy(), win)
+    windows["true_vessel_share"] = window_means(truth["vessel_share"].to_numpy(), win)
+    window_units.update(
+        true_Q_mean="uL/min", true_Q_peak="uL/min", true_inner_diameter="um",
+        true_tau_w="dyn/cm2", true_tau_w_peak="dyn/cm2", true_vessel_share="1",
+    )
+
+
+def truth_accuracy(ticks: pd.DataFrame, windows: pd.DataFrame, min_flow_fraction: float = 0.05):
+    """Estimates against the simulator's truth (tables with ``true_*`` columns).
+
+    Windows: the error of ``Q_mean`` and ``Q_eq9`` against the true mean vessel flow,
+    relative to the true flow over the windows whose true flow is at least
+    ``min_flow_fraction`` of the run's largest (``rel`` max and median), and relative to
+    that largest flow over all windows (``of_max``). Ticks: RMS error of ``Q_inst`` (µL/min
+    and relative to the RMS true flow) and the error of the windows' peak shear stress.
+    """
+    out: dict[str, Any] = {}
+    q_true = windows["true_Q_mean"].to_numpy()
+    scale = float(np.nanmax(np.abs(q_true))) if len(q_true) else float("nan")
+    big = np.abs(q_true) >= min_flow_fraction * scale
+    for name in ("Q_eq9", "Q_mean"):
+        err = windows[name].to_numpy() - q_true
+        rel = err[big] / np.abs(q_true[big])
+        out[name] = {
+            "windows": int(big.sum()),
+            "rel_max": float(np.nanmax(np.abs(rel))) if rel.size else float("nan"),
+            "rel_median": float(np.nanmedian(np.abs(rel))) if rel.size else float("nan"),
+            "of_max_max": float(np.nanmax(np.abs(err)) / scale) if err.size else float("nan"),
+            "abs_rms_uL_min": float(np.sqrt(np.nanmean(err**2))) if err.size else float("nan"),
+        }
+    e = ticks["Q_inst"].to_numpy() - ticks["true_Q_vessel"].to_numpy()
+    rms_true = float(np.sqrt(np.nanmean(ticks["true_Q_vessel"].to_numpy() ** 2)))
+    out["Q_inst"] = {
+        "rms_uL_min": float(np.sqrt(np.nanmean(e**2))),
+        "rms_relative": float(np.sqrt(np.nanmean(e**2)) / rms_true) if rms_true else float("nan"),
+    }
+    peak_err = windows["tau_w_peak"].to_numpy() - windows["true_tau_w_peak"].to_numpy()
+    tau_scale = float(np.nanmax(np.abs(windows["true_tau_w_peak"].to_numpy())))
+    out["tau_w_peak"] = {
+        "rms_dyn_cm2": float(np.sqrt(np.nanmean(peak_err**2))),
+        "max_of_max": float(np.nanmax(np.abs(peak_err)) / tau_scale) if tau_scale else float("nan"),
+    }
+    return out
+
+
+def _fits(windows: pd.DataFrame, specs: tuple[FitSpec, ...]) -> list[fitting.FitResult]:
+    results = []
+    for spec in specs:
+        stages: list[int | str | None]
+        if spec.stage == "each":
+            stages = sorted(windows["stage"].unique().tolist())
+        else:
+            stages = [spec.stage]
+        for stage in stages:
+            results.append(
+                fitting.fit_windows(
+                    windows, spec.y, spec.x, spec.model, stage=stage, exclude=spec.exclude
+                )
+            )
+    return results
