@@ -7,26 +7,31 @@ Method (docs/metrics.md describes it in full, with its measured accuracy):
    (NaN) longer than ``max_gap_s`` split the trace into segments, each analysed on its own,
    whose ends are treated like the trace's ends.
 2. Smoothing. A Savitzky-Golay filter (``scipy.signal.savgol_filter``, quadratic, window
-   ``smoothing_s``). A quadratic fit is exact at a diameter minimum whatever the asymmetry
-   of contraction and relaxation, so ESD is unbiased; the noise sigma is estimated robustly
-   from the residual (its MAD, corrected for the filter's own centre weight).
+   ``smoothing_s``) for finding the extrema and the flanks; the noise sigma is estimated
+   robustly from its residual (the MAD, corrected for the filter's own centre weight).
 3. Minima. ``scipy.signal.find_peaks`` on the negated smoothed trace with a prominence of
    ``min_amplitude_um`` (by default ``noise_factor`` noise sigmas, and at least 0.5 % of the
    median diameter). Prominence is measured from the nearest higher ground on either side,
    so slow baseline drift does not matter, and a second contraction that starts during the
    relaxation of the first is a minimum of its own once the diameter has risen between them
    by the threshold.
-4. Onset and end. From the half-amplitude point on each flank (where the slope is steep and
-   noise cannot stop the walk), walk outwards along the smoothed trace to the nearest local
-   maximum: before the minimum, end-diastole (``t_start``, EDD); after it, the end of
-   relaxation (``t_end``). Extrema are refined to sub-sample position with a parabola. A walk
-   that reaches a segment end has not seen its extremum: that time and what depends on it
-   are NaN and the contraction is incomplete.
-5. Baseline. A running upper envelope (running maximum over ``baseline_window_s``, then a
-   running mean over the same window) follows slow dilation; a contraction is ``complete``
-   when its onset was seen and the diameter at ``t_end`` has come back to within
-   ``relaxed_fraction`` of its depth (baseline minus ESD) of the baseline -- not when the
-   next contraction, a gap or the trace end cut its relaxation short.
+4. End-systole (``t_min``, ESD): a least-squares fit, to the unsmoothed samples around the
+   minimum, of two parabolas with a common vertex and different curvatures (systole is
+   faster than relaxation).
+5. End-diastole (``t_start``, EDD): from the half-depth point of the falling flank, a walk
+   back along the smoothed trace to the nearest local maximum, then a fit of the onset of
+   the fall (two quadratics meeting at the onset: the curvature jumps there, and the slope
+   too when the contraction interrupts a relaxation). EDD is the mean of the smoothed trace
+   over the ``smoothing_s`` before the onset when the vessel rested there (a diastolic
+   plateau), else the fitted value at the onset.
+6. Baseline and end of relaxation: a running upper envelope (running maximum over
+   ``baseline_window_s``, then a running mean over the same window) follows slow dilation.
+   ``t_end`` is when the diameter has recovered to within ``relaxed_fraction`` of the depth
+   (baseline - ESD) of the baseline, before the next onset: the contraction is then
+   ``complete``. Otherwise the relaxation was cut short: by the next contraction (``t_end``
+   is its onset), a gap or the trace end (``t_end`` NaN). A contraction whose onset the
+   trace did not show (before its start or a gap) has NaN onset, EDD and what depends on
+   them, and is incomplete.
 """
 
 from __future__ import annotations
@@ -172,6 +177,14 @@ def _crossing(s: np.ndarray, start: int, stop: int, level: float) -> float:
     return i0 + (i1 - i0) * (level - s[i0]) / (s[i1] - s[i0])
 
 
+def _first_at_or_above(s: np.ndarray, start: int, stop: int, level: float) -> int:
+    """Index of the first sample at or above ``level`` from ``start`` towards ``stop``
+    (either direction); ``stop`` when there is none."""
+    step = 1 if stop >= start else -1
+    k = np.flatnonzero(s[start : stop + step if stop + step >= 0 else None : step] >= level)
+    return start + step * int(k[0]) if k.size else stop
+
+
 def _local_max_before(ds: np.ndarray, lo: int, m: int) -> int | None:
     """Walk back from m while the trace rises going back; the local maximum reached, or None
     when the walk hits the segment start (index 0) without one."""
@@ -250,13 +263,13 @@ def _segment_contractions(
         hi = minima[k + 1] if k + 1 < len(minima) else last
         depth = s[lo : i + 1].max() - s[i]
         # end-systole: vertex fit where the smoothed trace is within a fraction of its depth
-        a = min(i - window // 2, math.ceil(_crossing(s, i, lo, s[i] + _FIT_FRACTION * depth)))
-        b = max(i + window // 2, math.floor(_crossing(s, i, hi, s[i] + _FIT_FRACTION * depth)))
+        a = min(i - window // 2, _first_at_or_above(s, i, lo, s[i] + _FIT_FRACTION * depth))
+        b = max(i + window // 2, _first_at_or_above(s, i, hi, s[i] + _FIT_FRACTION * depth))
         i_min, esd = _kink_fit(v, max(a, lo), min(b, hi), i, "vertex")
         if not math.isfinite(esd):
             i_min, esd = float(i), float(s[i])
         # end-diastole, first guess: walk back from the half-depth point to the local maximum
-        m = math.floor(_crossing(s, i, lo, esd + depth / 2))
+        m = _first_at_or_above(s, i, lo, esd + depth / 2)
         systoles.append((lo, i, i_min, esd, depth, _local_max_before(ds, lo, m)))
     rows = []
     previous_end = 0
@@ -270,9 +283,9 @@ def _segment_contractions(
             # a contraction that interrupts a relaxation starts at a corner
             kind = "corner" if k > 0 and k - 1 in interrupted else "smooth"
             rise = s[j_start] - s[lo : j_start + 1].min()
-            a = math.ceil(_crossing(-s, j_start, lo, -(s[j_start] - _ONSET_FRACTION * rise)))
-            a = max(j_start - 2 * window, a if math.isfinite(a) else lo)
-            b = math.floor(_crossing(-s, j_start, i, -(s[j_start] - _ONSET_FRACTION * depth)))
+            a = _first_at_or_above(-s, j_start, lo, -(s[j_start] - _ONSET_FRACTION * rise))
+            a = max(j_start - 2 * window, a)
+            b = _first_at_or_above(-s, j_start, i, -(s[j_start] - _ONSET_FRACTION * depth))
             i_start, edd = _kink_fit(v, a, b, j_start, kind)
             if not math.isfinite(edd):
                 i_start, edd = float(j_start), float(s[j_start])
@@ -358,18 +371,19 @@ def find_contractions(
         median diameter.
     baseline_window_s : window of the running upper envelope (the diastolic baseline), s;
         longer than a contraction, shorter than the drift.
-    relaxed_fraction : a contraction is complete when the diameter at its end is within
-        this fraction of its depth (baseline - ESD) of the baseline.
+    relaxed_fraction : relaxation ends (and the contraction is complete) when the diameter
+        is back within this fraction of the depth (baseline - ESD) of the baseline.
     max_gap_s : untracked gaps longer than this split the trace, s.
 
     Returns
     -------
     DataFrame, one row per contraction in time order, columns ``COLUMNS`` (units there and
-    in ``.attrs["units"]``): ``t_start`` (end-diastole), ``t_min`` (end-systole), ``t_end``
-    (end of relaxation) in the units of ``time_s``; EDD, ESD, amplitude = EDD - ESD (um);
-    EF = (EDD^2 - ESD^2) / EDD^2; stroke_volume = pi/4 (EDD^2 - ESD^2) L (nL);
-    contraction_time = t_min - t_start; relaxation_time = t_end - t_min;
-    half_relaxation_time (t_min to recovery of half the amplitude); complete (bool).
+    in ``.attrs["units"]``): ``t_start`` (end-diastole: onset), ``t_min`` (end-systole),
+    ``t_end`` (relaxed to within ``relaxed_fraction``, or the next onset), s; EDD, ESD,
+    amplitude = EDD - ESD (um); EF = (EDD^2 - ESD^2) / EDD^2; stroke_volume =
+    pi/4 (EDD^2 - ESD^2) L (nL); contraction_time = t_min - t_start;
+    relaxation_time = t_end - t_min; half_relaxation_time (t_min to recovery of half the
+    amplitude); complete (bool).
     Quantities that depend on an extremum the trace did not show (onset before the trace
     start or a gap, relaxation past its end) are NaN. ``.attrs`` also hold
     ``noise_sigma_um`` and ``threshold_um``.
@@ -543,7 +557,8 @@ def summarize_stages(
     Returns
     -------
     DataFrame indexed by stage name (index name ``stage``), stages in order of appearance;
-    ``.attrs["units"]`` gives the units and ``.attrs["contractions"]`` the contraction table.
+    ``.attrs["units"]`` gives the units. The tables of several vessels concatenate
+    (``pd.concat({vessel: table, ...}, names=["vessel"])``) into a cohort table.
     """
     d, t = _as_trace(diameter_um, time_s)
     try:
@@ -586,5 +601,5 @@ def summarize_stages(
         )
     out = pd.DataFrame.from_dict(rows, orient="index")
     out.index.name = "stage"
-    out.attrs.update(units=dict(SUMMARY_UNITS), contractions=table)
+    out.attrs["units"] = dict(SUMMARY_UNITS)
     return out
