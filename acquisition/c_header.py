@@ -15,9 +15,9 @@ The layout written and read here::
     float K1[2][10] = { ... };
 
 with G, H, C of Eq. 1, L of Eq. 8, Kca of Eq. 5 and K1 the applied rows of Eq. 7, row-major.
-Values are printed with 9 significant digits, so a float32 reading them gets exactly the
-float32 nearest the designed value. The parser accepts flat or nested brace lists, ``f``
-suffixes, ``const``/``static`` qualifiers and C comments.
+Values are the float32 nearest each designed value, printed with 9 significant digits, so
+that a C compiler reading them gets exactly that float32. The parser accepts flat or nested
+brace lists, ``f`` suffixes, ``const``/``static`` qualifiers and C comments.
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ def format_header(gains: FirmwareGains, comment: str = "") -> str:
     ]
     for name in MATRICES:
         a = getattr(gains, name)
-        rows = [", ".join(f"{v:.9g}" for v in row) for row in a]
+        rows = [", ".join(f"{v:.9g}" for v in row) for row in a.astype(np.float32)]
         body = ",\n    ".join(rows)
         lines.append(f"float {name}[{a.shape[0]}][{a.shape[1]}] = {{\n    {body}\n}};")
     return "\n".join(lines) + "\n"

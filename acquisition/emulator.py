@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import gc
 import json
 import logging
 import os
@@ -255,7 +256,12 @@ class Emulator:
         return thread
 
     def serve(self) -> None:
-        """Answer as the device until ``stop`` (or a disconnect fault)."""
+        """Answer as the device until ``stop`` (or a disconnect fault).
+
+        Objects allocated so far are frozen out of the cyclic garbage collector
+        (``gc.freeze``): its full passes over them stalled the tick by up to 0.2 s.
+        """
+        gc.freeze()
         try:
             self._serve()
         except _Gone:
@@ -432,7 +438,9 @@ class LinkEmulator(Emulator):
 
     def _tick(self) -> None:
         k = self._seq
-        if k > 0:
+        if k == 0:
+            self._t_start = time.monotonic()
+        else:
             if self.realtime:
                 self._receive(self._t_start + k * self.tick_s)
             else:
@@ -461,8 +469,9 @@ class LinkEmulator(Emulator):
             self._safe(k, "device interlock")
         enc1, enc2 = self._counts(reading)
         t_us = round(reading.device_time_s * 1e6) % 2**32
-        sample = Sample(k, t_us, enc1, enc2, reading.p1_counts, reading.p2_counts,
-                        int(self._applied[1]), status)
+        sample = Sample(
+            k, t_us, enc1, enc2, reading.p1_counts, reading.p2_counts, int(self._applied[1]), status
+        )
         frame = sample.frame()
         data = self._damage(fault, frame, len(frame) // 2)
         if fault is not None and fault.kind == "truncate":
@@ -514,13 +523,15 @@ class Uno32Emulator(Emulator):
     ``gains`` are the matrices compiled into the board (a parsed C header); by default the
     protocol's controller is designed for the ``uno32`` backend as ``elps-acquire`` would
     design it and passed through the C header, so that the board runs the header's float32
-    numbers. The board's arithmetic is float32, like the PIC32's ``float``.
+    numbers. The board computes in ``board_dtype``: float32 like the PIC32's ``float`` by
+    default; float64 takes single-precision rounding out of comparisons with the simulator.
 
     Parameters (besides ``Emulator``'s)
     -----------------------------------
     gains : the board's matrices.
     boot_s : wall time from a reset to the status lines.
     start_delay_s : the board's wait between zeroing the counters and its first tick (3 s).
+    board_dtype : np.float32 (the PIC32) or np.float64.
     """
 
     kind = "uno32"
@@ -532,9 +543,11 @@ class Uno32Emulator(Emulator):
         gains: FirmwareGains | None = None,
         boot_s: float = 0.05,
         start_delay_s: float = 3.0,
+        board_dtype: type[np.floating] = np.float32,
         **kwargs: Any,
     ) -> None:
         super().__init__(protocol, **kwargs)
+        self.board_dtype = board_dtype
         if gains is None:
             gains = parse_header(format_header(board_gains(protocol)))
         self.gains = gains
@@ -606,7 +619,7 @@ class Uno32Emulator(Emulator):
             self._run_open_loop(mode, n_samples)
 
     def _read_pair(self) -> np.ndarray:
-        return np.frombuffer(self._read(8), dtype="<f4").astype(np.float32)
+        return np.frombuffer(self._read(8), dtype="<f4").astype(self.board_dtype)
 
     def _tick_start(self, k: int, t_start: float) -> Fault | None:
         """Wait for tick ``k`` (the timer, when real-time) and apply faults before it."""
@@ -665,20 +678,21 @@ class Uno32Emulator(Emulator):
         self._print(DONE)
 
     def _run_control(self, n_samples: int) -> None:
-        """Mode c: the paper's MPC and observer on the board, in float32."""
+        """Mode c: the paper's MPC and observer on the board, in ``board_dtype``."""
         g = self.gains
         G, H, C, L, Kca, K1 = (
-            np.asarray(a, np.float32) for a in (g.G, g.H, g.C, g.L, g.Kca, g.K1)
+            np.asarray(a, self.board_dtype) for a in (g.G, g.H, g.C, g.L, g.Kca, g.K1)
         )
-        limit = np.float32(self.protocol.rig.dac_range_V)
+        limit = self.board_dtype(self.protocol.rig.dac_range_V)
         window = np.array([self._read_pair() for _ in range(g.Hp)])
         reading = self._sample()
         ma = MovingAverage(self.protocol.controller.moving_average_samples, 2)
         ma.fill([reading.p1_cmH2O, reading.p2_cmH2O])
-        y0 = np.array([reading.p1_cmH2O - reading.p2_cmH2O,
-                       0.5 * (reading.p1_cmH2O + reading.p2_cmH2O)])
+        y0 = np.array(
+            [reading.p1_cmH2O - reading.p2_cmH2O, 0.5 * (reading.p1_cmH2O + reading.p2_cmH2O)]
+        )
         fixed = np.eye(g.n) - g.G + g.L @ g.C
-        x = np.linalg.solve(fixed, g.L @ y0).astype(np.float32)
+        x = np.linalg.solve(fixed, g.L @ y0).astype(self.board_dtype)
         valve = ValveLogic(self.protocol.rig.valve_toggle_mm)
         self._zero_counters()
         self._wait(self.start_delay_s)
@@ -688,7 +702,7 @@ class Uno32Emulator(Emulator):
             r_now, window = window[0], np.vstack([window[1:], self._read_pair()])
             reading = self._sample()
             p = ma([reading.p1_cmH2O, reading.p2_cmH2O])
-            y = np.array([p[0] - p[1], 0.5 * (p[0] + p[1])], dtype=np.float32)
+            y = np.array([p[0] - p[1], 0.5 * (p[0] + p[1])], dtype=self.board_dtype)
             if self._interlock(k, reading):
                 return
             x1, x2 = self._positions_mm(reading)

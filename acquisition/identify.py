@@ -28,7 +28,9 @@ Signals are used as given (no mean removal); remove means or offsets before iden
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Literal
@@ -44,13 +46,14 @@ logger = logging.getLogger(__name__)
 
 Method = Literal["moesp", "n4sid", "cva"]
 
-import os
-_LSQ = os.environ.get("LSQ", "trf")
 _POOR_FIT_PERCENT = 50.0
 """A free-simulation fit (%) on the estimation data below this draws a warning."""
 
 _RANK_RTOL = 1e-9
 """Relative singular-value threshold under which an input Hankel matrix is rank deficient."""
+
+_BARRIER_RESIDUAL = 1e100
+"""Residual returned for a step to an unstable model, so that the solver refuses the step."""
 
 _MIN_COLUMNS_PER_ROW = 2
 """The Hankel matrices need at least this many columns per row for a usable LQ factorisation."""
@@ -119,6 +122,7 @@ def predict(
         raise InputError(f"prediction horizon k must be an integer >= 1, got {k!r}")
     k = int(k)
     real = _Realisation.of(model, x0)
+    _check_stable(real.G - real.K @ real.C, "model predictor (G - K C)")
     x_pred, _ = real.innovations(u, y)
     Hu = u @ model.H.T
     for _ in range(k - 1):
@@ -158,10 +162,12 @@ def compare(model: StateSpaceModel, u: np.ndarray, y: np.ndarray) -> Comparison:
     """
     u, y = _check_signals(u, y)
     _check_model_data(model, u, y)
-    x0_sim = _Realisation.of(model, None, with_K=False).least_squares(("x0",), u, y).x0
+    _check_stable(model.G, "model (G)")
+    simulator = _Realisation.of(model, None, with_K=False).least_squares(("x0",), u, y)
+    y_sim = y - simulator.innovations(u, y)[1]
     x0_pred = _Realisation.of(model, None).least_squares(("x0",), u, y).x0
-    y_sim, _ = model.simulate(u, x0_sim)
     y_pred = predict(model, u, y, 1, x0_pred)
+    x0_sim = simulator.x0
     return Comparison(
         fit_simulation_percent=fit_percent(y, y_sim),
         fit_prediction_percent=fit_percent(y, y_pred),
@@ -196,6 +202,7 @@ def singular_values(
     (i p,) singular values, descending.
     """
     u, y = _check_signals(u, y)
+    _check_method(method)
     horizon = _check_horizon(horizon, 1, u, y)
     return _Subspace.of(u, y, horizon, method).s
 
@@ -211,6 +218,7 @@ def identify(
     refine: bool = True,
     estimate_D: bool = False,
     x0: Literal["estimate", "zero"] = "estimate",
+    focus: Literal["prediction", "simulation"] = "prediction",
     max_nfev: int = 100,
 ) -> StateSpaceModel:
     """Identify a discrete-time innovation-form state-space model (Eq. 1 with noise model).
@@ -229,6 +237,10 @@ def identify(
     estimate_D : estimate the feed-through D; otherwise D = 0 (the rig's outputs do not
         respond within a sample).
     x0 : ``"estimate"`` the initial state of the estimation record, or take it as ``"zero"``.
+    focus : ``"prediction"`` (MATLAB's default): minimise one-step prediction errors with K
+        free, giving a noise model; ``"simulation"``: minimise free-simulation errors with
+        K = 0 (an output-error model, returned with K = None), which favours the free-run fit
+        when the disturbance is strongly coloured.
     max_nfev : bound on residual evaluations per least-squares pass of the refinement.
 
     Returns
@@ -251,18 +263,21 @@ def identify(
         raise InputError(f"model order must be an integer >= 1, got {order!r}")
     if x0 not in ("estimate", "zero"):
         raise InputError(f"x0 must be 'estimate' or 'zero', got {x0!r}")
+    if focus not in ("prediction", "simulation"):
+        raise InputError(f"focus must be 'prediction' or 'simulation', got {focus!r}")
+    _check_method(method)
     order = int(order)
-    p = y.shape[1]
     if horizon is None:
-        horizon = max(-(-order // p) + 1, 10)
+        horizon = _default_horizon(order, y.shape[1])
     horizon = _check_horizon(horizon, order, u, y)
-    free = _free_blocks(estimate_D, x0 == "estimate")
+    free = _free_blocks(estimate_D, x0 == "estimate", focus == "prediction")
 
     real = _Subspace.of(u, y, horizon, method).realisation(order, u, y, free)
     weight = _whitening(real.innovation_covariance(u, y))
     cost_sub = _cost(real, weight, u, y)
     info: dict = {
         "method": method,
+        "focus": focus,
         "horizon": horizon,
         "n_samples": int(u.shape[0]),
         "subspace_cost": cost_sub,
@@ -274,7 +289,7 @@ def identify(
         info["refinement"] = status
         if status == "accepted":
             real = refined
-    model = real.model(Ts)
+    model = real.model(Ts, with_K="K" in free)
     fits = compare(model, u, y)
     info.update(
         x0=real.x0.tolist(),
@@ -282,10 +297,13 @@ def identify(
         fit_simulation_percent=fits.fit_simulation_percent.tolist(),
         fit_prediction_percent=fits.fit_prediction_percent.tolist(),
     )
-    _warn_if_poor(model, fits)
-    return StateSpaceModel(
-        G=model.G, H=model.H, C=model.C, D=model.D, Ts=Ts, K=model.K, meta={"identification": info}
+    logger.info(
+        "identified order %d (%s, horizon %d): estimation fit %s %% simulated, %s %% predicted",
+        order, method, horizon, np.round(fits.fit_simulation_percent, 1).tolist(),
+        np.round(fits.fit_prediction_percent, 1).tolist(),
     )
+    _warn_if_poor(model, fits)
+    return dataclasses.replace(model, meta={"identification": info})
 
 
 @dataclass(frozen=True)
@@ -328,7 +346,8 @@ def select_order(
     if not orders:
         raise InputError("orders is empty; expected at least one model order")
     u_val, y_val = _check_signals(u_val, y_val, names=("u_val", "y_val"))
-    identify_options.setdefault("horizon", max(-(-max(orders) // np.shape(y)[-1]) + 1, 10))
+    u, y = _check_signals(u, y)
+    identify_options.setdefault("horizon", _default_horizon(max(orders), y.shape[1]))
     models = tuple(identify(u, y, Ts, n, **identify_options) for n in orders)
     fits = np.array([compare(mod, u_val, y_val).fit_simulation_percent for mod in models])
     for n, fit in zip(orders, fits, strict=True):
@@ -384,6 +403,24 @@ def _check_model_data(model: StateSpaceModel, u: np.ndarray, y: np.ndarray) -> N
         raise InputError(
             f"data has {u.shape[1]} input(s) and {y.shape[1]} output(s); the model has "
             f"m = {model.m}, p = {model.p}"
+        )
+
+
+def _default_horizon(order: int, p: int) -> int:
+    """Past and future horizon: max(ceil(n / p) + 1, 10) samples."""
+    return max(-(-order // p) + 1, 10)
+
+
+def _check_method(method: str) -> None:
+    if method not in ("moesp", "n4sid", "cva"):
+        raise InputError(f"method must be 'moesp', 'n4sid' or 'cva', got {method!r}")
+
+
+def _check_stable(F: np.ndarray, what: str) -> None:
+    radius = float(np.max(np.abs(np.linalg.eigvals(F))))
+    if radius >= 1.0:
+        raise InputError(
+            f"{what} is unstable (largest pole magnitude {radius:.4f}): its outputs diverge"
         )
 
 
@@ -482,8 +519,9 @@ class _Realisation:
         x0 = np.zeros(model.n) if x0 is None else np.asarray(x0, float).reshape(model.n)
         return cls(model.G, model.H, model.C, model.D, K, x0)
 
-    def model(self, Ts: float) -> StateSpaceModel:
-        return StateSpaceModel(G=self.G, H=self.H, C=self.C, D=self.D, Ts=Ts, K=self.K)
+    def model(self, Ts: float, with_K: bool = True) -> StateSpaceModel:
+        K = self.K if with_K else None
+        return StateSpaceModel(G=self.G, H=self.H, C=self.C, D=self.D, Ts=Ts, K=K)
 
     def replace(self, **blocks: np.ndarray) -> _Realisation:
         return _Realisation(**{b: blocks.get(b, getattr(self, b)) for b in _BLOCKS})
@@ -537,12 +575,12 @@ class _Realisation:
         s[k+1] = (G - K C) s[k] + dG x̂ + dH u + dK e - K w,   s[0] = dx0,   de = -C s - w.
         """
         x, e = self.innovations(u, y)
-        n, p, q = self.n, self.C.shape[0], dirs.G.shape[0]
+        p, q = self.C.shape[0], dirs.G.shape[0]
         z = np.hstack([x, u, e])
         drive_maps = np.concatenate(
             [dirs.G - self.K @ dirs.C, dirs.H - self.K @ dirs.D, dirs.K], axis=2
         )
-        drive = (z @ drive_maps.transpose(2, 0, 1).reshape(z.shape[1], q * n)).reshape(-1, q, n)
+        drive = (z @ drive_maps.transpose(2, 0, 1).reshape(z.shape[1], -1)).reshape(-1, q, self.n)
         s = _recursion(self.G - self.K @ self.C, drive, dirs.x0)[:-1]
         out_maps = np.concatenate([dirs.C, dirs.D], axis=2).transpose(2, 0, 1)
         w = (z[:, : out_maps.shape[0]] @ out_maps.reshape(-1, q * p)).reshape(-1, q, p)
@@ -567,13 +605,47 @@ class _Realisation:
 
 
 def _recursion(F: np.ndarray, drive: np.ndarray, s0: np.ndarray) -> np.ndarray:
-    """s[k+1] = F s[k] + drive[k] for k < N along the first axis; s has shape (N+1, ..., n)."""
-    s = np.empty((drive.shape[0] + 1, *drive.shape[1:]))
-    s[0] = s0
+    """States of s[k+1] = F s[k] + drive[k], s[0] = s0, for k < N.
+
+    Parameters
+    ----------
+    F : (n, n) state matrix.
+    drive : (N, n) input to one state vector, or (N, q, n) to a stack of q of them.
+    s0 : (n,) or (q, n) initial states.
+
+    Returns
+    -------
+    (N + 1, n) or (N + 1, q, n) states.
+
+    Runs in two levels to keep Python loops short: the N samples are cut into about √N blocks
+    of L samples; each block's response from rest is computed for all blocks at once (L
+    vectorised steps), then the block starts are chained with F^L (N / L steps), then each
+    block's free response from its start is added (L vectorised steps). The arithmetic is that
+    of the plain recursion, regrouped.
+    """
+    N, shape, n = drive.shape[0], drive.shape[1:], F.shape[0]
+    L = max(1, math.isqrt(N))
+    blocks = -(-N // L)
+    padded = np.zeros((blocks * L, *shape))
+    padded[:N] = drive
+    d = padded.reshape(blocks, L, -1, n).transpose(1, 0, 2, 3)  # (L, blocks, q, n)
     Ft = np.ascontiguousarray(F.T)
-    for k in range(drive.shape[0]):
-        np.matmul(s[k], Ft, out=s[k + 1])
-        s[k + 1] += drive[k]
+    local = np.zeros((L + 1, blocks, d.shape[2], n))
+    for step in range(L):
+        local[step + 1] = (local[step].reshape(-1, n) @ Ft).reshape(local[step].shape) + d[step]
+    starts = np.empty((blocks + 1, d.shape[2], n))
+    starts[0] = s0.reshape(-1, n)
+    jump = np.linalg.matrix_power(F, L).T
+    for b in range(blocks):
+        starts[b + 1] = starts[b] @ jump + local[L, b]
+    free = starts[:-1]
+    out = np.empty((L, blocks, d.shape[2], n))
+    for step in range(L):
+        out[step] = free + local[step]
+        free = (free.reshape(-1, n) @ Ft).reshape(free.shape)
+    s = np.empty((N + 1, *shape))
+    s[:N] = out.transpose(1, 0, 2, 3).reshape(blocks * L, *shape)[:N]
+    s[N] = starts[-1].reshape(shape) if N == blocks * L else s[N - 1] @ Ft + drive[N - 1]
     return s
 
 
@@ -589,10 +661,9 @@ def _cost(real: _Realisation, weight: np.ndarray, u: np.ndarray, y: np.ndarray) 
     return float(np.mean(np.sum((e @ weight) ** 2, axis=1)))
 
 
-def _free_blocks(estimate_D: bool, estimate_x0: bool) -> tuple[str, ...]:
-    return tuple(
-        b for b in _BLOCKS if (b != "D" or estimate_D) and (b != "x0" or estimate_x0)
-    )
+def _free_blocks(estimate_D: bool, estimate_x0: bool, estimate_K: bool) -> tuple[str, ...]:
+    fixed = {"D": not estimate_D, "x0": not estimate_x0, "K": not estimate_K}
+    return tuple(b for b in _BLOCKS if not fixed.get(b, False))
 
 
 def _ddlc_basis(real: _Realisation, free: tuple[str, ...]) -> np.ndarray:
@@ -640,8 +711,6 @@ class _Subspace:
 
     @classmethod
     def of(cls, u: np.ndarray, y: np.ndarray, horizon: int, method: str) -> _Subspace:
-        if method not in ("moesp", "n4sid", "cva"):
-            raise InputError(f"method must be 'moesp', 'n4sid' or 'cva', got {method!r}")
         i, m, p = horizon, u.shape[1], y.shape[1]
         Uh, Yh = _hankel(u, 2 * i), _hankel(y, 2 * i)
         j = Uh.shape[1]
@@ -666,7 +735,7 @@ class _Subspace:
         self, order: int, u: np.ndarray, y: np.ndarray, free: tuple[str, ...]
     ) -> _Realisation:
         """(G, C) by shift invariance of Γ, (H, D) by least squares on the simulation error,
-        K by least squares with ARX innovations (or K = 0 when that predicts better, by the
+        K by the filter Riccati equation (or K = 0 when that predicts better, by the
         determinant of the innovation covariance), x0 by least squares on the prediction
         error."""
         n, m, p = order, self.m, self.p
@@ -684,43 +753,43 @@ class _Subspace:
             G = _reflect_poles(G)
         zero = _Realisation(G, np.zeros((n, m)), C, np.zeros((p, m)), np.zeros((n, p)), np.zeros(n))
         real = zero.least_squares(tuple(b for b in ("H", "D", "x0") if b in free), u, y)
-        candidates = [_innovation_gain(real, u, y, self.horizon, "D" in free), real]
+        candidates = [real]
+        if "K" in free:
+            candidates.append(real.replace(K=self._kalman_gain(real, gamma, u, y)))
         if "x0" in free:
             candidates = [c.least_squares(("x0",), u, y) for c in candidates]
+        # A short past horizon can make the state-sequence K predict worse than none at all.
         return min(candidates, key=lambda c: np.linalg.det(c.innovation_covariance(u, y)))
 
+    def _kalman_gain(
+        self, real: _Realisation, gamma: np.ndarray, u: np.ndarray, y: np.ndarray
+    ) -> np.ndarray:
+        """K from the covariances of the state-sequence residuals via the filter Riccati eq.
 
-def _innovation_gain(
-    real: _Realisation, u: np.ndarray, y: np.ndarray, arx_order: int, with_D: bool
-) -> _Realisation:
-    """``real`` with K fitted by linear least squares, the innovations taken from an ARX model.
-
-    The innovations ê of a high-order ARX model (``arx_order`` past samples of y and u)
-    stand in for e; then y - ê = C x + D u with x[k+1] = G x + H u + K ê is linear in
-    (K, x0). Returns ``real`` unchanged when the fitted predictor G - K C is unstable.
-    """
-    N, m = u.shape
-    n, p = real.n, y.shape[1]
-    regressors = [_hankel(y[:-1], arx_order), _hankel(u[:-1], arx_order)]
-    if with_D:
-        regressors.append(u[arx_order:].T)
-    Z = np.vstack(regressors)
-    target = y[arx_order:].T
-    e_hat = np.zeros_like(y)
-    e_hat[arx_order:] = (target - np.linalg.lstsq(Z.T, target.T, rcond=None)[0].T @ Z).T
-    aug = _Realisation(
-        real.G, np.hstack([real.H, np.zeros((n, p))]), real.C,
-        np.hstack([real.D, np.eye(p)]), np.zeros((n, p)), np.zeros(n),
-    )
-    free = ("H", "x0")
-    mask = np.concatenate([np.tile(np.arange(m + p) >= m, n), np.ones(n, bool)])
-    basis = np.eye(mask.size)[:, mask]
-    fit = aug.fitted(aug.directions(basis, free), np.hstack([u, e_hat]), y)
-    candidate = real.replace(K=fit.H[:, m:])
-    if candidate.radius() >= 1.0:
-        logger.info("ARX-based K gives an unstable predictor; starting from K = 0")
-        return real
-    return candidate
+        The states X = Γ⁺ (Yf /_Uf Wp) are one linear map of the past data w_p, so successive
+        columns share one basis; the residuals of x[k+1] = G x + H u and y = C x + D u give
+        the noise covariances (Q, S, R).
+        """
+        i, m, p, n = self.horizon, self.m, self.p, real.n
+        mi, wi = m * i, (m + p) * i
+        L22, L32 = self.L[mi : mi + wi, mi : mi + wi], self.L[mi + wi :, mi : mi + wi]
+        past = np.vstack([_hankel(u, 2 * i)[:mi], _hankel(y, 2 * i)[: p * i]])
+        X = np.linalg.lstsq(gamma, L32 @ np.linalg.lstsq(L22, past, rcond=1e-12)[0], rcond=None)[0]
+        uk, yk = u[i : i + X.shape[1]].T, y[i : i + X.shape[1]].T
+        W = X[:, 1:] - real.G @ X[:, :-1] - real.H @ uk[:, :-1]
+        V = (yk - real.C @ X - real.D @ uk)[:, :-1]
+        cov = np.cov(np.vstack([W, V]), bias=True)
+        Q, S, R = cov[:n, :n], cov[:n, n:], cov[n:, n:]
+        try:
+            P = scipy.linalg.solve_discrete_are(real.G.T, real.C.T, Q, R, s=S)
+            K = (real.G @ P @ real.C.T + S) @ np.linalg.inv(real.C @ P @ real.C.T + R)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            logger.warning("Riccati equation for K failed (%s); starting from K = 0", exc)
+            return np.zeros((n, p))
+        if real.replace(K=K).radius() >= 1.0:
+            logger.warning("subspace K gives an unstable predictor; starting from K = 0")
+            return np.zeros((n, p))
+        return K
 
 
 def _hankel(signal: np.ndarray, rows: int) -> np.ndarray:
@@ -769,7 +838,7 @@ def _refine(
         def residuals(beta, base=base, dirs=dirs):
             real = base.moved(dirs, beta)
             if real.radius() >= 1.0:
-                return np.full(y.size, np.inf if _LSQ == "trf" else 1e150 ** 0.5)
+                return np.full(y.size, _BARRIER_RESIDUAL)
             return (real.innovations(u, y)[1] @ weight).ravel()
 
         def jacobian(beta, base=base, dirs=dirs):
@@ -777,7 +846,7 @@ def _refine(
             return (de @ weight).transpose(0, 2, 1).reshape(y.size, -1)
 
         sol = scipy.optimize.least_squares(
-            residuals, np.zeros(dirs.G.shape[0]), jac=jacobian, method=_LSQ, x_scale="jac",
+            residuals, np.zeros(dirs.G.shape[0]), jac=jacobian, method="lm", x_scale="jac",
             max_nfev=max_nfev,
         )
         cost = 2.0 * sol.cost / u.shape[0]

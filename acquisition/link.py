@@ -17,6 +17,7 @@ device's watchdog sets 0 V and releases the valve by itself when commands stop c
 from __future__ import annotations
 
 import binascii
+import gc
 import logging
 import struct
 import time
@@ -332,7 +333,13 @@ class LinkBackend(Backend):
 
     # -- session -------------------------------------------------------------------------
     def open(self) -> RigReading:
-        """Open the port, shake hands (version and scales), START, and return sample 0."""
+        """Open the port, shake hands (version and scales), START, and return sample 0.
+
+        Objects allocated so far are frozen out of the cyclic garbage collector
+        (``gc.freeze``): its full passes over them stalled the host by up to 0.2 s, longer
+        than the sample timeout.
+        """
+        gc.freeze()
         self._t0 = time.monotonic()
         try:
             self._serial = serial.Serial(self.port, self.baud, timeout=self.timeout_s)

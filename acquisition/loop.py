@@ -162,6 +162,8 @@ def run_protocol(
     stage = -1
     try:
         reading = backend.open()
+        for t_event, kind, message, fields in backend.take_events():
+            writer.events.write(t_event, 0, kind, message, **fields)
         ma.fill([reading.p1_cmH2O, reading.p2_cmH2O])
         p = ma([reading.p1_cmH2O, reading.p2_cmH2O])
         controller.initialize(np.array([p[0] - p[1], 0.5 * (p[0] + p[1])]))

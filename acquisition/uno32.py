@@ -111,6 +111,7 @@ class Uno32Port:
         self.timeout_s = timeout_s
         self.start_timeout_s = start_timeout_s
         self._serial: serial.Serial | None = None
+        self._buffer = bytearray()
         self._t0 = time.monotonic()
         self.t_line_s = 0.0
 
@@ -120,18 +121,31 @@ class Uno32Port:
         self._t0 = time.monotonic()
         self._open_serial()
         time.sleep(self.reset_wait_s)
+        self._receive(0.0)
         lines = []
-        try:
-            waiting = self._serial.read(self._serial.in_waiting)
-        except (serial.SerialException, OSError) as exc:
-            raise RigFault(f"{self.port}: link lost while the board booted: {exc}") from None
-        for line in waiting.decode("ascii", errors="replace").splitlines():
+        while b"\n" in self._buffer:
+            line = self._take_line()
             if line.strip():
                 lines.append(line.strip())
                 log.info("board: %s", line.strip())
         return lines
 
+    def _receive(self, timeout_s: float) -> None:
+        """Append what arrives within ``timeout_s`` (at least one byte, unless none came)."""
+        try:
+            self._serial.timeout = max(0.0, timeout_s)
+            self._buffer += self._serial.read(max(1, self._serial.in_waiting))
+        except (serial.SerialException, OSError) as exc:
+            raise RigFault(f"link lost: {exc}") from None
+
+    def _take_line(self) -> str:
+        end = self._buffer.index(b"\n") + 1
+        raw = bytes(self._buffer[:end])
+        del self._buffer[:end]
+        return raw.decode("ascii", errors="replace").rstrip("\r\n")
+
     def _open_serial(self) -> None:
+        self._buffer.clear()
         try:
             self._serial = serial.Serial(self.port, self.baud, timeout=self.timeout_s)
         except (serial.SerialException, OSError) as exc:
@@ -171,17 +185,16 @@ class Uno32Port:
     def read_line(self, timeout_s: float | None = None) -> str:
         """The next line (CR LF stripped); a timeout, a line cut short or a lost link is a
         RigFault."""
-        try:
-            self._serial.timeout = self.timeout_s if timeout_s is None else timeout_s
-            raw = self._serial.readline()
-        except (serial.SerialException, OSError) as exc:
-            raise RigFault(f"link lost: {exc}") from None
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self._buffer and (left := deadline - time.monotonic()) > 0:
+            self._receive(left)
         self.t_line_s = time.monotonic() - self._t0
-        if not raw:
-            raise RigFault(f"no line from the board for {self._serial.timeout * 1e3:.0f} ms")
-        if not raw.endswith(b"\n"):
-            raise RigFault(f"line cut short (no CR LF within the timeout): {raw!r}")
-        return raw.decode("ascii", errors="replace").rstrip("\r\n")
+        if b"\n" in self._buffer:
+            return self._take_line()
+        if self._buffer:
+            raise RigFault(f"line cut short (no CR LF within the timeout): {bytes(self._buffer)!r}")
+        raise RigFault(f"no line from the board for {timeout_s * 1e3:.0f} ms")
 
     def reset(self) -> None:
         """Reset the board by reopening the port (0 V, valve released). Never raises."""
@@ -241,7 +254,7 @@ class Uno32Backend(Backend):
             raise RigFault(f"the board ended the run early, at tick {self._k}")
         if kind != "data":
             raise RigFault(f"unexpected line from the board at tick {self._k}: {line!r}")
-        _, _, x1, x2, p1, p2, _ = values
+        _, _, x1, x2, p1, p2, _ = values.tolist()
         counts = hsc_counts(np.array([p1, p2]))
         reading = RigReading(
             self._k * self.tick_s, x1, x2, p1, p2, int(counts[0]), int(counts[1]), False

@@ -1,7 +1,7 @@
 """Diameter tracking (elps.processing.diameter): speed, accuracy on simulated frames, hard
-synthetic frames, and the real artery video against VasoTracker 2.
+synthetic frames, the real artery video against VasoTracker 2, and VasoTracker's edge rule.
 
-Prints four tables:
+Prints five tables:
 
 1. speed: in-memory tracking of 640x480 simulated frames (default settings), and decoding
    separately (a HuffYUV camera folder written by elps.video; the real multi-page TIFF), in
@@ -15,12 +15,17 @@ Prints four tables:
    each alone and all together: outer / inner RMS error, pixels, and speed;
 4. the real artery video (../shared/data/vasotracker_artery, or $ELPS_SHARED_DATA) against
    VasoTracker 2's own output on the same frames: median outer / inner diameter, the
-   constriction's timing and depth, the inner diameter at full constriction.
+   constriction's timing and depth, the inner diameter at full constriction; VasoTracker's
+   edge rule (:func:`vasotracker_rule`) rerun on the frames with its default and with a
+   narrow boxcar; and the outer skirt (:func:`outer_skirt_px`): how far the profile stays
+   below the background beyond a blurred step of the edge's own width;
+5. VasoTracker's edge rule on simulated frames (known diameters), against its boxcar width.
 
 Run: python benchmarks/bench_diameter.py [--frames N]
 
 The artefact functions (``add_pin``, ``add_bubbles``, ``defocus``, ``hard_frames``) post-process
-render_frame output; tests/processing/test_diameter.py uses them too.
+render_frame output; tests/processing/test_diameter.py and figure_diameter_overlay.py use them
+and the two analysis functions too.
 """
 
 from __future__ import annotations
@@ -29,15 +34,24 @@ import argparse
 import os
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pandas as pd
+from scipy.ndimage import gaussian_filter1d, uniform_filter1d
+from scipy.special import ndtri
 
 from elps.acquisition.camera import edge_positions_px, render_frame
 from elps.acquisition.config import CameraConfig
-from elps.processing.diameter import read_chunks, track_frames, track_video
+from elps.processing.diameter import (
+    LineEdges,
+    detect_edges,
+    read_chunks,
+    track_frames,
+    track_video,
+)
 from elps.video import VideoWriter
 
 ARTERY_UM_PER_PX = 1 / 0.93
@@ -143,6 +157,27 @@ def add_bubbles(
     return out if horizontal else np.ascontiguousarray(out.T)
 
 
+def add_outer_layer(
+    frame: np.ndarray,
+    edges_px: tuple[float, float, float, float],
+    horizontal: bool,
+    width_px: float = 4.0,
+    transmission: float = 0.9,
+    blur_px: float = 1.0,
+) -> np.ndarray:
+    """A faint tissue layer (an adventitia) ``width_px`` wide, of ``transmission``, lying
+    outside both outer walls, blurred by ``blur_px``; the walls themselves stay put."""
+    image = _across(frame, horizontal).astype(np.float32)
+    low, high = edges_px[0], edges_px[3]
+    top = np.arange(image.shape[0], dtype=np.float64)  # pixel i spans [i, i + 1)
+    cover = np.clip(np.minimum(top + 1, low) - np.maximum(top, low - width_px), 0, 1)
+    cover += np.clip(np.minimum(top + 1, high + width_px) - np.maximum(top, high), 0, 1)
+    cover = gaussian_filter1d(cover, blur_px) if blur_px > 0 else cover
+    image *= (1 - (1 - transmission) * cover).astype(np.float32)[:, None]
+    out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
+    return out if horizontal else np.ascontiguousarray(out.T)
+
+
 def defocus(frame: np.ndarray, sigma_px: float) -> np.ndarray:
     """Focus drift: extra Gaussian blur of ``sigma_px`` (the walls stay where they are)."""
     if sigma_px <= 0:
@@ -174,6 +209,173 @@ def hard_frames(
             frame = add_bubbles(frame, edges[k], horizontal, rng)
         out[k] = defocus(frame, blur[k])
     return out, outer_px, inner_px
+
+
+VASOTRACKER_SMOOTH_PX = 21
+"""VasoTracker 2's default boxcar width (its settings.toml: smooth 21, integration 20 rows,
+10 lines, outlier threshold 5.5): the settings behind vasotracker2_output_every5th.csv."""
+
+
+def vasotracker_rule(
+    frames: np.ndarray,
+    smooth_px: int = VASOTRACKER_SMOOTH_PX,
+    n_lines: int = 10,
+    rows_averaged: int = 20,
+    outlier_z: float = 5.5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """VasoTracker 2's bright-field outer edges, rewritten from its description so that the
+    comparison can be rerun on any frames, simulated ones with known diameters included.
+
+    ``frames`` (n, h, w) uint8 hold a vertical vessel. ``n_lines`` rows, h / (n_lines + 1)
+    apart, each the mean of ``rows_averaged`` rows, are smoothed by a ``smooth_px`` boxcar and
+    differenced (forward), and the difference is smoothed by two more boxcars. The low outer
+    edge is the most negative difference in the profile's first half, the high one the most
+    positive difference beyond a tenth of the rest. Lines whose diameter has a modified
+    z-score (0.6745 |d - median| / MAD) above ``outlier_z`` are dropped, the others averaged.
+
+    Returns (scan rows (L,), edges (n, L, 2) in continuous pixel coordinates, mean outer
+    diameter (n,) px).
+    """
+    spacing = int(frames.shape[1] / (n_lines + 1))
+    rows = spacing + spacing * np.arange(n_lines)
+    half = rows_averaged // 2
+    profiles = np.stack([frames[:, r - half : r + half].mean(axis=1) for r in rows], axis=1)
+    smooth = uniform_filter1d(profiles, smooth_px, axis=-1, mode="nearest")
+    slope = np.diff(smooth, axis=-1)
+    for _ in range(2):
+        slope = uniform_filter1d(slope, smooth_px, axis=-1, mode="nearest")
+    n_slope = slope.shape[-1]
+    low = np.argmin(slope[..., : profiles.shape[-1] // 2], axis=-1)
+    beyond = np.arange(n_slope) >= (low + (n_slope - low) // 10)[..., None]
+    high = np.argmax(np.where(beyond, slope, -np.inf), axis=-1)
+    edges = np.stack([low, high], axis=-1) + 1.0  # slope[i] lies between samples i and i + 1
+    diameter = edges[..., 1] - edges[..., 0]
+    deviation = np.abs(diameter - np.median(diameter, axis=1, keepdims=True))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = 0.6745 * deviation / np.median(deviation, axis=1, keepdims=True)
+    keep = ~(z > outlier_z)
+    mean = np.where(keep, diameter, 0.0).sum(axis=1) / keep.sum(axis=1)
+    return rows, edges, mean
+
+
+@dataclass(frozen=True)
+class OuterSkirt:
+    """Per outer edge (2 walls: low, high; n frames; L lines), from :func:`outer_skirt_px`.
+
+    ``skirt_px``: distance outside the edge over which the profile stays below the background
+    beyond what a blurred step of the edge's own width explains; ``return_px``: distance from
+    the edge to where the profile is back at the background; ``blur_sigma_px``: the step's
+    blur, from the slope at the edge; ``background_grey`` / ``background_slope`` (grey per
+    pixel, outwards) and ``contrast_grey`` (background minus wall, twice the drop to the edge)
+    describe the step. NaN where a line has no edge or its background window leaves the ROI.
+    """
+
+    skirt_px: np.ndarray
+    return_px: np.ndarray
+    blur_sigma_px: np.ndarray
+    background_grey: np.ndarray
+    background_slope: np.ndarray
+    contrast_grey: np.ndarray
+
+
+def _band_profiles(frames: np.ndarray, edges: LineEdges) -> np.ndarray:
+    """(n, L, X) float: the scan lines of ``edges``, each band averaged along the vessel."""
+    g = edges.geometry
+    c0, c1, b = g.cross_start_px, g.cross_stop_px, g.band_px
+    if g.axis == "vertical":
+        bands = [frames[:, s : s + b, c0:c1].mean(axis=1) for s in g.line_start_px]
+    else:
+        bands = [frames[:, c0:c1, s : s + b].mean(axis=2) for s in g.line_start_px]
+    return np.stack(bands, axis=1)
+
+
+def _at(values: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """``values`` (..., X) linearly interpolated at sample ``position`` (...)."""
+    i = np.clip(np.floor(position), 0, values.shape[-1] - 2).astype(np.intp)[..., None]
+    frac = position[..., None] - i
+    lo, hi = (np.take_along_axis(values, i + k, axis=-1) for k in (0, 1))
+    return (lo + frac * (hi - lo))[..., 0]
+
+
+def outer_skirt_px(
+    frames: np.ndarray,
+    edges: LineEdges,
+    noise_k: float = 3.0,
+    background_px: tuple[int, int] = (12, 30),
+    edge_sigma_px: float = 1.5,
+) -> OuterSkirt:
+    """Whether there is tissue outside the tracker's outer edges: how far the profile stays
+    darker than the background beyond a blurred step with the edge's own width.
+
+    On each scan line of ``edges`` (:func:`detect_edges` on ``frames``), walking outwards from
+    the outer edge in the line's band profile: the background is a straight line fitted from
+    ``background_px[0]`` to ``background_px[1]`` pixels outside the edge; the step's contrast
+    C is twice the drop from the background to the edge (the edge is the half-level point);
+    its blur sigma_b follows from the slope at the edge, g0 = C / (sqrt(2 pi) sigma), sigma^2 =
+    sigma_b^2 + ``edge_sigma_px``^2 (the Gaussian derivative measuring it). The profile comes
+    back to within tol = ``noise_k`` noise sigmas of the background at a distance d from the
+    edge (sub-pixel, by linear interpolation); a blurred step does so at
+    sigma_b Phi^-1(1 - tol / C). The skirt is d minus that: 0 for a sharp boundary blurred by
+    any amount, the width of any fainter tissue outside the edge otherwise.
+    """
+    profiles = _band_profiles(frames, edges)
+    n, n_lines, width = profiles.shape
+    second = np.abs(np.diff(profiles, 2, axis=-1)).reshape(n, -1)
+    tol = noise_k * 1.4826 * np.median(second, axis=1)[:, None] / np.sqrt(6)
+    slope = gaussian_filter1d(profiles, edge_sigma_px, axis=-1, order=1, mode="nearest")
+    sample = edges.geometry.cross_start_px + 0.5  # image position of sample 0's centre
+    out = {name: np.full((2, n, n_lines), np.nan) for name in OuterSkirt.__dataclass_fields__}
+    near, far = background_px
+    for wall, position in enumerate((edges.outer_low_px, edges.outer_high_px)):
+        # u: sample index running inwards from the outside of this wall.
+        if wall == 0:
+            profile, falling, edge = profiles, -slope, position - sample
+        else:
+            profile, falling = profiles[..., ::-1], slope[..., ::-1]
+            edge = width - 1 - (position - sample)
+        ok = np.isfinite(edge) & (np.floor(np.nan_to_num(edge)) - far + 1 >= 0)
+        edge = np.where(ok, edge, far + 1.0)
+        base = np.floor(edge).astype(np.intp)[..., None]
+        idx = base - np.arange(near, far)
+        grey = np.take_along_axis(profile, idx, axis=-1)
+        t = idx - edge[..., None]
+        t_mean, g_mean = t.mean(axis=-1), grey.mean(axis=-1)
+        b_slope = ((t - t_mean[..., None]) * (grey - g_mean[..., None])).sum(axis=-1) / (
+            (t - t_mean[..., None]) ** 2
+        ).sum(axis=-1)
+        b_edge = g_mean - b_slope * t_mean  # background extrapolated to the edge
+        contrast = 2 * (b_edge - _at(profile, edge))
+        sigma = contrast / (np.sqrt(2 * np.pi) * _at(falling, edge))
+        blur = np.sqrt(np.clip(sigma**2 - edge_sigma_px**2, 0, None))
+        walk = base - np.arange(near)  # outwards from the edge
+        deficit = b_edge[..., None] + b_slope[..., None] * (walk - edge[..., None])
+        deficit -= np.take_along_axis(profile, walk, axis=-1)
+        back = deficit <= tol[..., None]
+        first = np.argmax(back, axis=-1)
+        # The crossing of tol lies between the first sample back at the background and the
+        # one inside it (or the edge itself, whose deficit is C / 2).
+        inside = np.maximum(first - 1, 0)[..., None]
+        u_out = (base[..., 0] - first).astype(np.float64)
+        d_out = np.take_along_axis(deficit, first[..., None], axis=-1)[..., 0]
+        u_in = np.where(first > 0, u_out + 1, edge)
+        d_in = np.where(
+            first > 0, np.take_along_axis(deficit, inside, axis=-1)[..., 0], 0.5 * contrast
+        )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            crossing = u_out + (tol - d_out) / (d_in - d_out) * (u_in - u_out)
+            step = blur * ndtri(1 - tol / contrast)
+        distance = edge - np.where(back.any(axis=-1), crossing, np.nan)
+        valid = ok & (contrast > 2 * tol)
+        for name, value in (
+            ("skirt_px", distance - step),
+            ("return_px", distance),
+            ("blur_sigma_px", blur),
+            ("background_grey", b_edge),
+            ("background_slope", -b_slope),
+            ("contrast_grey", contrast),
+        ):
+            out[name][wall] = np.where(valid, value, np.nan)
+    return OuterSkirt(**out)
 
 
 def _errors(table: pd.DataFrame, outer_px: np.ndarray, inner_px: np.ndarray) -> dict:
@@ -278,14 +480,20 @@ def bench_hard(n_frames: int) -> pd.DataFrame:
     return pd.DataFrame(rows).T
 
 
-def bench_real() -> pd.DataFrame | None:
+def artery_paths() -> tuple[Path, Path] | None:
+    """(video, VasoTracker 2's output) of the real artery recording, or None if absent."""
     folder = shared_data_dir() / "vasotracker_artery"
     tif = folder / "artery_every5th.tif"
     csv = folder / "vasotracker2_output_every5th.csv"
-    if not (tif.exists() and csv.exists()):
+    return (tif, csv) if tif.exists() and csv.exists() else None
+
+
+def bench_real() -> pd.DataFrame | None:
+    paths = artery_paths()
+    if paths is None:
         return None
-    ours = track_video(tif, progress=False)
-    theirs = pd.read_csv(csv)
+    ours = track_video(paths[0], progress=False)
+    theirs = pd.read_csv(paths[1])
 
     def summary(outer: np.ndarray, inner: np.ndarray) -> dict:
         first = float(np.nanmedian(outer[:10]))
@@ -322,6 +530,83 @@ def bench_real() -> pd.DataFrame | None:
     return table
 
 
+BOXCARS_PX = (21, 15, 9, 5)
+"""Boxcar widths at which VasoTracker's rule is rerun: its default first."""
+
+
+def bench_outer_boundary() -> tuple[pd.DataFrame, pd.DataFrame] | None:
+    """Where the outer boundary of the real artery is: VasoTracker's rule rerun on the frames
+    at several boxcar widths (its default reproduces its own output), and the outer skirt of
+    the tracker's edges (:func:`outer_skirt_px`) on the real frames and on simulated ones."""
+    paths = artery_paths()
+    if paths is None:
+        return None
+    frames = np.concatenate(list(read_chunks(paths[0])))
+    theirs = pd.read_csv(paths[1])
+    ours = track_frames(frames)["outer_diameter"].to_numpy()
+    rule = {"ELPS": {"median_outer_px": np.median(ours), "first_10_outer_px": np.median(ours[:10])}}
+    for width in BOXCARS_PX:
+        _, edges, mean = vasotracker_rule(frames, smooth_px=width)
+        row = {
+            "median_outer_px": np.median(mean),
+            "first_10_outer_px": np.median(mean[:10]),
+            "ELPS / rule (medians)": np.median(ours) / np.median(mean),
+        }
+        if width == VASOTRACKER_SMOOTH_PX:
+            per_line = edges[..., 1] - edges[..., 0]
+            vt_lines = theirs[[f"od_line{k}" for k in range(per_line.shape[1])]].to_numpy()
+            row["lines equal to VT's output"] = float(np.mean(per_line == vt_lines))
+            row["max |mean - VT avg_outer|"] = float(
+                np.max(np.abs(mean - theirs["avg_outer_diam_px"]))
+            )
+        rule[f"VasoTracker's rule, {width}-px boxcars"] = row
+
+    cases = {
+        "real 0-39": frames[:40],
+        "real 40-119": frames[40:],
+    }
+    for blur in (1.0, 2.5):
+        cases[f"simulated, blur {blur} px"] = sequence(30, CameraConfig(blur_sigma_px=blur), 3)[0]
+    skirt = {}
+    for name, stack in cases.items():
+        found = outer_skirt_px(stack, detect_edges(stack))
+        for wall, side in enumerate(("low", "high")):
+            value = found.skirt_px[wall]
+            skirt[f"{name}, {side} wall"] = {
+                "skirt_median_px": np.nanmedian(value),
+                "skirt_q25_px": np.nanpercentile(value, 25),
+                "skirt_q75_px": np.nanpercentile(value, 75),
+                "lines_over_2px_%": 100 * np.nanmean(value[np.isfinite(value)] > 2),
+                "return_median_px": np.nanmedian(found.return_px[wall]),
+                "blur_sigma_median_px": np.nanmedian(found.blur_sigma_px[wall]),
+            }
+    return pd.DataFrame(rule).T, pd.DataFrame(skirt).T
+
+
+def bench_vasotracker_simulated(n_frames: int) -> pd.DataFrame:
+    """VasoTracker's rule (:func:`vasotracker_rule`, no ROI) on simulated frames of a vertical
+    vessel with known diameters, at several boxcar widths, and ELPS on the same frames: outer
+    bias and RMS error, pixels. (With the pin in its scan lines the rule measures the pin:
+    VasoTracker is used with an ROI drawn to leave pins out.)"""
+    config = CameraConfig(vessel_axis="vertical")
+    cases = {
+        "plain": sequence(n_frames, config, seed=2)[:2],
+        "bubbles": hard_frames(n_frames, config, seed=2, pin=False, focus_drift_px=0.0)[:2],
+        "focus drift 0-3 px": hard_frames(n_frames, config, seed=2, pin=False, bubbles=False)[:2],
+    }
+    rows = {}
+    for name, (frames, outer_px) in cases.items():
+        row = {}
+        for width in BOXCARS_PX:
+            error = vasotracker_rule(frames, smooth_px=width)[2] - outer_px
+            row[f"rule {width} px: bias"] = error.mean()
+            row[f"rule {width} px: RMS"] = np.sqrt(np.mean(error**2))
+        error = track_frames(frames)["outer_diameter"].to_numpy() - outer_px
+        row["ELPS: bias"], row["ELPS: RMS"] = error.mean(), np.sqrt(np.mean(error**2))
+        rows[name] = row
+    return pd.DataFrame(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="frames per speed test")
@@ -334,9 +619,13 @@ def main() -> None:
     print("3. Hard synthetic frames, pixels\n", bench_hard(60), "\n", sep="")
     real = bench_real()
     if real is None:
-        print("4. Real artery video: data not found (set ELPS_SHARED_DATA)")
+        print("4. Real artery video: data not found (set ELPS_SHARED_DATA)\n")
     else:
-        print("4. Real artery video vs VasoTracker 2, pixels\n", real, sep="")
+        rule, skirt = bench_outer_boundary()
+        print("4. Real artery video vs VasoTracker 2, pixels\n", real, "\n", sep="")
+        print("4b. VasoTracker's edge rule rerun on the real frames\n", rule, "\n", sep="")
+        print("4c. Outer skirt beyond a blurred step of the edge's width\n", skirt, "\n", sep="")
+    print("5. VasoTracker's rule on simulated frames, pixels\n", bench_vasotracker_simulated(30))
 
 
 if __name__ == "__main__":

@@ -1,14 +1,24 @@
-"""Figure for docs/diameter.md: detected edges drawn on frames, and the real video's trace.
+"""Figures for docs/diameter.md: detected edges drawn on frames, the real video's trace, and
+the real artery's wall profiles with ELPS's and VasoTracker 2's outer edges.
 
-Panels: (a) the real artery (../shared/data/vasotracker_artery, or $ELPS_SHARED_DATA) at the
-start, (b) at full constriction, (c) a hard synthetic frame (pin near the wall, bubbles, focus
-drift), each with the outer (red) and inner (cyan) edge found on every scan line, lines the
-robust combination rejected as crosses; (d) a zoom on the left wall of (a) with ELPS's outer
-edge on VasoTracker 2's ten scan lines and where VasoTracker's outer diameters put that edge
-(half its diameter from ELPS's centreline: its output holds widths, not positions); (e) outer
-and inner diameter over the real video, ELPS against VasoTracker 2's own output.
+Overlay figure: (a) the real artery (../shared/data/vasotracker_artery, or $ELPS_SHARED_DATA)
+at the start, (b) at full constriction, (c) a hard synthetic frame (pin near the wall,
+bubbles, focus drift), each with the outer (red) and inner (cyan) edge found on every scan
+line, lines the robust combination rejected as crosses; (d) a zoom on the left wall of (a)
+with ELPS's outer edge and VasoTracker 2's on its ten scan lines (its edge rule rerun,
+:func:`bench_diameter.vasotracker_rule`, which reproduces its output); (e) outer and inner
+diameter over the real video, ELPS against VasoTracker 2's own output.
+
+Profile figure: (a)-(h) the grey profiles VasoTracker 2 measures (its scan lines, 20 rows
+each) across the left and right walls, with ELPS's outer edge, VasoTracker's (21-px boxcars,
+its default) and its rule with 5-px boxcars; the blurred step that ELPS's edge and its
+measured width describe, and where the profile is back at the background
+(:func:`bench_diameter.outer_skirt_px`); (i) how much wider than ELPS VasoTracker's rule reads
+on the real video, and how much wider than the truth on simulated frames, against its boxcar
+width; (j) the outer skirt of every ELPS edge on the real video and on simulated frames.
 
 Run: python benchmarks/figure_diameter_overlay.py [--out docs/img/diameter_overlay_artery.png]
+[--profiles-out docs/img/diameter_profiles_artery.png]
 """
 
 from __future__ import annotations
@@ -22,7 +32,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-from bench_diameter import hard_frames, shared_data_dir  # noqa: E402
+from bench_diameter import (  # noqa: E402
+    VASOTRACKER_SMOOTH_PX,
+    artery_paths,
+    hard_frames,
+    outer_skirt_px,
+    sequence,
+    vasotracker_rule,
+)
+from scipy.special import ndtr  # noqa: E402
 
 from elps.acquisition.config import CameraConfig  # noqa: E402
 from elps.processing.diameter import (  # noqa: E402
@@ -34,6 +52,8 @@ from elps.processing.diameter import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
+NARROW_BOXCAR_PX = 5
+"""VasoTracker's rule with this boxcar is unbiased on simulated frames (bench table 5)."""
 
 
 def draw(ax: plt.Axes, frame: np.ndarray, edges: LineEdges, k: int, title: str) -> None:
@@ -56,15 +76,15 @@ def draw(ax: plt.Axes, frame: np.ndarray, edges: LineEdges, k: int, title: str) 
     ax.set_axis_off()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--out", type=Path, default=ROOT / "docs" / "img" / "diameter_overlay_artery.png"
+def vasotracker_lines(frames: np.ndarray) -> LineEdges:
+    """ELPS's edges on VasoTracker 2's scan lines of the 512-row artery frames (rows 46, 92,
+    ..., 460, each the mean of the 20 rows around it)."""
+    return detect_edges(
+        frames, roi=(0, 36, 640, 470), n_lines=10, settings=TrackerSettings(band_px=20)
     )
-    args = parser.parse_args()
-    folder = shared_data_dir() / "vasotracker_artery"
-    frames = np.concatenate(list(read_chunks(folder / "artery_every5th.tif")))
-    theirs = pd.read_csv(folder / "vasotracker2_output_every5th.csv")
+
+
+def overlay_figure(frames: np.ndarray, theirs: pd.DataFrame, out: Path) -> None:
     ours = track_frames(frames)
     trough = int(ours["outer_diameter"].rolling(5, center=True).median().idxmin())
     edges = detect_edges(frames[[0, trough]])
@@ -75,11 +95,8 @@ def main() -> None:
     hard_edges = detect_edges(hard[k_hard : k_hard + 1])
     hard_table = track_frames(hard)
 
-    # VasoTracker 2's scan lines on this video: rows 46, 92, ..., 460, 20 rows averaged.
-    vt_lines = detect_edges(
-        frames[:1], roi=(0, 36, 640, 470), n_lines=10, settings=TrackerSettings(band_px=20)
-    )
-    vt_outer = theirs[[f"od_line{k}" for k in range(10)]].to_numpy()[0]
+    vt_lines = vasotracker_lines(frames[:1])
+    vt_rows, vt_edges, _ = vasotracker_rule(frames[:1])
 
     fig = plt.figure(figsize=(13, 8.6))
     grid = fig.add_gridspec(2, 3)
@@ -109,13 +126,12 @@ def main() -> None:
     )
 
     ax = fig.add_subplot(grid[1, 0])
-    rows = vt_lines.geometry.line_center_px
     low = vt_lines.outer_low_px[0]
-    centre = 0.5 * (low + vt_lines.outer_high_px[0])
     x0, y0 = int(np.nanmin(low)) - 40, 170
     ax.imshow(frames[0], cmap="gray", vmin=0, vmax=255, extent=(0, 640, 512, 0))
+    rows = vt_lines.geometry.line_center_px
     ax.plot(low, rows, "|", color="red", ms=12, mew=2, label="ELPS outer edge")
-    ax.plot(centre - vt_outer / 2, rows, "|", color="lime", ms=12, mew=2, label="VasoTracker 2")
+    ax.plot(vt_edges[0, :, 0], vt_rows, "|", color="lime", ms=12, mew=2, label="VasoTracker 2")
     ax.set_xlim(x0, x0 + 90)
     ax.set_ylim(y0 + 150, y0)
     ax.legend(fontsize=8, loc="lower left")
@@ -135,9 +151,128 @@ def main() -> None:
     ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    print(f"wrote {args.out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}")
+
+
+def profiles_figure(frames: np.ndarray, out: Path) -> None:
+    # (frame index, VasoTracker scan line): three lines before the constriction (line 4 runs
+    # through cells stuck to the right wall), one at its trough (index 57).
+    cases = [(0, 2), (0, 7), (0, 4), (57, 6)]
+    picked = sorted({k for k, _ in cases})
+    lines = vasotracker_lines(frames[picked])
+    skirt = outer_skirt_px(frames[picked], lines)
+    rows, vt_default, _ = vasotracker_rule(frames[picked])
+    vt_narrow = vasotracker_rule(frames[picked], smooth_px=NARROW_BOXCAR_PX)[1]
+
+    fig = plt.figure(figsize=(15, 10.5))
+    grid = fig.add_gridspec(3, 4, height_ratios=(1, 1, 1.1))
+    letters = iter("abcdefgh")
+    for n, (k, line) in enumerate(cases):
+        f = picked.index(k)
+        row = rows[line]
+        profile = frames[k, row - 10 : row + 10].mean(axis=0)
+        x = np.arange(profile.size) + 0.5
+        for wall, position in enumerate((lines.outer_low_px, lines.outer_high_px)):
+            ax = fig.add_subplot(grid[n // 2, 2 * (n % 2) + wall])
+            edge = position[f, line]
+            outward = -1.0 if wall == 0 else 1.0
+            background = skirt.background_grey[wall, f, line]
+            slope = skirt.background_slope[wall, f, line]
+            contrast = skirt.contrast_grey[wall, f, line]
+            blur = skirt.blur_sigma_px[wall, f, line]
+            dist = outward * (x - edge)  # distance outside the edge, px
+            model = dist > -3
+            step = background + slope * dist - contrast * ndtr(-dist / max(blur, 1e-3))
+            ax.plot(x, profile, "k.-", ms=3, lw=0.8, label="profile (20 rows)")
+            ax.plot(x[model], step[model], color="0.5", ls="--", lw=1.2, label="blurred step")
+            ax.axvline(edge, color="red", lw=1.5, label="ELPS outer edge")
+            ax.axvline(vt_default[f, line, wall], color="green", lw=1.5, label="VasoTracker 2")
+            ax.axvline(
+                vt_narrow[f, line, wall],
+                color="C0",
+                ls=":",
+                lw=1.5,
+                label=f"its rule, {NARROW_BOXCAR_PX}-px boxcars",
+            )
+            back = edge + outward * skirt.return_px[wall, f, line]
+            ax.plot([back], [background], "v", color="orange", ms=7, label="back at background")
+            lo, hi = sorted((edge + outward * 22, edge - outward * 10))
+            ax.set_xlim(lo, hi)
+            ax.set_ylim(min(profile[int(lo) : int(hi)].min(), 40) - 5, profile.max() + 8)
+            ax.grid(alpha=0.3)
+            ax.set_xlabel("x, px")
+            ax.set_title(
+                f"({next(letters)}) index {k}, row {row}, {('left', 'right')[wall]} wall: "
+                f"skirt {skirt.skirt_px[wall, f, line]:+.1f} px",
+                fontsize=9,
+            )
+            if n == 0 and wall == 0:
+                ax.set_ylabel("grey level")
+                ax.legend(fontsize=7, loc="lower left")
+
+    widths = np.arange(3, 24, 2)
+    ours_median = np.median(track_frames(frames)["outer_diameter"])
+    sim, sim_outer, *_ = sequence(30, CameraConfig(vessel_axis="vertical"), seed=2)
+    real = [np.median(vasotracker_rule(frames, smooth_px=w)[2]) - ours_median for w in widths]
+    synthetic = [np.mean(vasotracker_rule(sim, smooth_px=w)[2] - sim_outer) for w in widths]
+    ax = fig.add_subplot(grid[2, :2])
+    ax.plot(widths, real, "o-", color="C3", label="real artery: rule minus ELPS (medians)")
+    ax.plot(widths, synthetic, "s--", color="C0", label="simulated frames: rule minus truth")
+    ax.axvline(VASOTRACKER_SMOOTH_PX, color="green", lw=0.8)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xlabel("VasoTracker's boxcar width, px (its default: 21)")
+    ax.set_ylabel("outer diameter read wider by, px")
+    ax.set_title("(i) VasoTracker's rule against its smoothing", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+    ax = fig.add_subplot(grid[2, 2:])
+    bins = np.arange(-3, 8.01, 0.25)
+    real_skirt = outer_skirt_px(frames, detect_edges(frames)).skirt_px
+    sim_skirt = outer_skirt_px(sim, detect_edges(sim)).skirt_px
+    for values, colour, name in (
+        (real_skirt[0], "C3", "real, left wall"),
+        (real_skirt[1], "C1", "real, right wall"),
+        (sim_skirt, "C0", "simulated (sharp walls)"),
+    ):
+        values = values[np.isfinite(values)]
+        ax.hist(
+            np.clip(values, bins[0], bins[-1]),
+            bins,
+            density=True,
+            histtype="step",
+            color=colour,
+            lw=1.5,
+            label=f"{name}: median {np.median(values):+.2f} px",
+        )
+    ax.set_xlabel("skirt beyond the blurred step, px (per line and frame)")
+    ax.set_ylabel("density")
+    ax.set_title("(j) faint material outside ELPS's outer edges", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    print(f"wrote {out}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--out", type=Path, default=ROOT / "docs" / "img" / "diameter_overlay_artery.png"
+    )
+    parser.add_argument(
+        "--profiles-out", type=Path, default=ROOT / "docs" / "img" / "diameter_profiles_artery.png"
+    )
+    args = parser.parse_args()
+    paths = artery_paths()
+    if paths is None:
+        raise SystemExit("real artery data not found (set ELPS_SHARED_DATA)")
+    frames = np.concatenate(list(read_chunks(paths[0])))
+    overlay_figure(frames, pd.read_csv(paths[1]), args.out)
+    profiles_figure(frames, args.profiles_out)
 
 
 if __name__ == "__main__":

@@ -165,10 +165,18 @@ def emulate_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--start-delay-s", type=float, default=3.0, help="uno32: the board's wait before tick 0"
     )
+    parser.add_argument(
+        "--board-float",
+        choices=["32", "64"],
+        default="32",
+        help="uno32: the board's arithmetic, float32 like the PIC32 (default) or float64",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     from pathlib import Path
+
+    import numpy as np
 
     from elps.acquisition.c_header import read_header
     from elps.acquisition.emulator import Fault, LinkEmulator, Uno32Emulator
@@ -188,7 +196,11 @@ def emulate_main(argv: Sequence[str] | None = None) -> int:
         if args.device == "uno32":
             gains = read_header(args.header) if args.header else None
             emulator = Uno32Emulator(
-                protocol, gains=gains, start_delay_s=args.start_delay_s, **common
+                protocol,
+                gains=gains,
+                start_delay_s=args.start_delay_s,
+                board_dtype=np.float32 if args.board_float == "32" else np.float64,
+                **common,
             )
         else:
             emulator = LinkEmulator(protocol, **common)

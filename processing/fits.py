@@ -159,8 +159,14 @@ def fit_linear(
     (positions, or ``labels`` when given). Needs at least 3 points."""
     xs, ys, used, excluded, dropped = _prepare(x, y, exclude, labels)
     common = dict(
-        y=y_name, x=x_name, confidence=confidence, n=int(xs.size), used=tuple(map(int, used)),
-        excluded=excluded, dropped=dropped, selection=selection,
+        y=y_name,
+        x=x_name,
+        confidence=confidence,
+        n=int(xs.size),
+        used=tuple(map(int, used)),
+        excluded=excluded,
+        dropped=dropped,
+        selection=selection,
     )
     names = ("intercept", "slope")
     if xs.size < 3 or np.ptp(xs) == 0:
@@ -208,12 +214,21 @@ def fit_exponential(
     names = ("offset", "amplitude", "rate") if offset else ("amplitude", "rate")
     x0 = float(xs.min()) if xs.size else 0.0
     common = dict(
-        y=y_name, x=x_name, confidence=confidence, n=int(xs.size), x0=x0,
-        used=tuple(map(int, used)), excluded=excluded, dropped=dropped, selection=selection,
+        y=y_name,
+        x=x_name,
+        confidence=confidence,
+        n=int(xs.size),
+        x0=x0,
+        used=tuple(map(int, used)),
+        excluded=excluded,
+        dropped=dropped,
+        selection=selection,
     )
     if xs.size < len(names) + 1 or np.ptp(xs) == 0:
         return _failed(
-            "exponential", names, f"need at least {len(names) + 1} points at 2 or more x values",
+            "exponential",
+            names,
+            f"need at least {len(names) + 1} points at 2 or more x values",
             **common,
         )
     u = xs - x0
@@ -291,12 +306,24 @@ def fit_windows(
         selection = f"stage {rows['stage_name'].iloc[0] if 'stage_name' in rows else stage}"
     labels = rows["window"].to_numpy() if "window" in rows else None
     kwargs = dict(
-        exclude=exclude, confidence=confidence, x_name=x, y_name=y, labels=labels,
+        exclude=exclude,
+        confidence=confidence,
+        x_name=x,
+        y_name=y,
+        labels=labels,
         selection=selection,
     )
     if model == "linear":
         return fit_linear(rows[x].to_numpy(), rows[y].to_numpy(), **kwargs)
     return fit_exponential(rows[x].to_numpy(), rows[y].to_numpy(), offset=offset, **kwargs)
+
+
+FITS_COLUMNS = (
+    "y", "x", "model", "selection", "n", "r2", "aic", "aicc", "rmse", "x0", "confidence",
+    "n_excluded", "success", "formula",
+    *(f"{p}{s}" for p in PARAMETERS for s in ("", "_stderr", "_ci_low", "_ci_high")),
+)  # fmt: skip
+"""Columns of :func:`fits_table`."""
 
 
 def fits_table(results: Sequence[FitResult]) -> pd.DataFrame:
@@ -327,4 +354,4 @@ def fits_table(results: Sequence[FitResult]) -> pd.DataFrame:
             row[f"{name}_ci_low"] = r.ci_low.get(name, np.nan)
             row[f"{name}_ci_high"] = r.ci_high.get(name, np.nan)
         rows.append(row)
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=FITS_COLUMNS)

@@ -2,16 +2,18 @@
 
 Windows (:func:`stage_windows`). Each stage of the protocol is cut into consecutive windows
 of ``window_s`` starting at the stage's first tick, so no window straddles a change of
-stage; a last, shorter window is kept when it lasts at least ``min_fraction`` of
-``window_s``. A window owns the encoder increments ``x[k+1] - x[k]`` of its ticks
+stage; each edge is the tick nearest its time, and a last, shorter window is kept when it
+lasts at least ``min_fraction`` of ``window_s`` (less half a tick, so that clock drift does
+not decide). A window owns the encoder increments ``x[k+1] - x[k]`` of its ticks
 ``start <= k < stop``, so consecutive windows share their edge tick and every increment is
 counted exactly once; its duration is ``t[stop] - t[start]`` on the synchronised host clock.
 
 Mean flow, Eq. 9: ``Q = A_c / (2 dt) [sum dx1_k delta_k - sum dx2_k delta_k]`` with
 ``delta_k = +1`` while the valve is off and ``-1`` while it is on. ``delta_k`` is the valve
 state logged at tick k, the state under which the rig moved from tick k to k + 1 (the loop
-applies the valve rule before it drives the stages), so a window holding valve switches is
-summed piecewise, each run of increments with its own sign (:func:`eq9_flow`).
+applies the valve rule before it drives the stages; on a backend with a command delay, the
+state logged that many ticks earlier), so a window holding valve switches is summed
+piecewise, each run of increments with its own sign (:func:`eq9_flow`).
 
 Beyond the paper (``Q_storage``): the syringes' displacement does not all pass the vessel
 while the pressures change; the side compliances C1, C2 take up ``C1 dP1 - C2 dP2`` and
@@ -103,10 +105,16 @@ class Hydraulics:
     @classmethod
     def from_protocol(cls, protocol: dict[str, Any]) -> Hydraulics:
         """From a run's resolved protocol (``metadata["protocol"]``): its ``rig`` and
-        ``vessel`` sections, defaults (``elps.acquisition.config``) for what is missing."""
+        ``vessel`` sections, defaults (``elps.acquisition.config``) for what is missing;
+        keys this version does not know (a run written by another version) are ignored."""
+
+        def known(section: str, model: type) -> dict[str, Any]:
+            given = protocol.get(section) or {}
+            return {k: v for k, v in given.items() if k in model.model_fields}
+
         try:
-            rig = RigConfig(**(protocol.get("rig") or {}))
-            vessel = VesselConfig(**(protocol.get("vessel") or {}))
+            rig = RigConfig(**known("rig", RigConfig))
+            vessel = VesselConfig(**known("vessel", VesselConfig))
         except ValueError as exc:
             raise InputError(f"metadata.json: protocol rig/vessel sections: {exc}") from None
         return cls(
@@ -137,6 +145,7 @@ def stage_windows(
         raise InputError(f"min_fraction: expected 0 < min_fraction <= 1, got {min_fraction}")
     if t.size < 2 or st.shape != t.shape:
         raise InputError("t_s, stage: expected (n,) arrays of at least 2 ticks")
+    half_tick = 0.5 * float(np.median(np.diff(t)))
     change = np.flatnonzero(np.diff(st) != 0) + 1
     seg_starts = np.r_[0, change]
     seg_ends = np.r_[change, t.size - 1]
@@ -145,14 +154,22 @@ def stage_windows(
         if s1 <= s0:
             continue
         edges_t = t[s0] + window_s * np.arange(1, int((t[s1] - t[s0]) / window_s) + 1)
-        inner = np.searchsorted(t, edges_t - 1e-9 * window_s)
+        inner = np.searchsorted(t, edges_t - half_tick)
         bounds = np.unique(np.r_[s0, inner[inner < s1], s1])
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            if t[b] - t[a] >= min_fraction * window_s * (1 - 1e-9):
-                rows.append((a, b, int(st[s0]), t[a], t[b]))
-    table = pd.DataFrame(rows, columns=["start", "stop", "stage", "t_start_s", "t_end_s"])
-    table["duration_s"] = table["t_end_s"] - table["t_start_s"]
-    return table
+            if t[b] - t[a] >= min_fraction * window_s - half_tick:
+                rows.append((a, b, int(st[s0])))
+    a, b, st_w = (np.array([r[i] for r in rows], dtype=np.int64) for i in range(3))
+    return pd.DataFrame(
+        {
+            "start": a,
+            "stop": b,
+            "stage": st_w,
+            "t_start_s": t[a],
+            "t_end_s": t[b],
+            "duration_s": t[b] - t[a],
+        }
+    )
 
 
 def _window_sums(per_increment: np.ndarray, windows: pd.DataFrame) -> np.ndarray:
@@ -160,9 +177,15 @@ def _window_sums(per_increment: np.ndarray, windows: pd.DataFrame) -> np.ndarray
     return cs[windows["stop"].to_numpy()] - cs[windows["start"].to_numpy()]
 
 
-def valve_sign(valve: np.ndarray) -> np.ndarray:
-    """delta of Eq. 9: +1 while the valve is off, -1 while it is on (valve state 0/1)."""
-    return np.where(np.asarray(valve) > 0.5, -1.0, 1.0)
+def valve_sign(valve: np.ndarray, delay_ticks: int = 0) -> np.ndarray:
+    """delta of Eq. 9 per tick: +1 while the valve is off, -1 while it is on, from the logged
+    valve state (0/1). ``delay_ticks``: ticks between a logged command and the rig acting on
+    it (``command_delay_ticks`` of the run's metadata: 1 on the link backends), so that
+    increment k takes the state logged at tick k - delay."""
+    on = np.asarray(valve) > 0.5
+    if delay_ticks > 0:
+        on = np.r_[np.repeat(on[:1], delay_ticks), on[:-delay_ticks]]
+    return np.where(on, -1.0, 1.0)
 
 
 def eq9_flow(
@@ -171,9 +194,11 @@ def eq9_flow(
     valve: np.ndarray,
     windows: pd.DataFrame,
     plunger_area_mm2: float,
+    valve_delay_ticks: int = 0,
 ) -> np.ndarray:
-    """Eq. 9 mean flow of each window, µL/min, from stage positions (mm) and valve state."""
-    delta = valve_sign(valve)[:-1]
+    """Eq. 9 mean flow of each window, µL/min, from stage positions (mm) and the logged
+    valve state (:func:`valve_sign`)."""
+    delta = valve_sign(valve, valve_delay_ticks)[:-1]
     dx = delta * (np.diff(np.asarray(x1_mm, float)) - np.diff(np.asarray(x2_mm, float)))
     dt = windows["duration_s"].to_numpy()
     return plunger_area_mm2 * _window_sums(dx, windows) / (2 * dt) * S_PER_MIN
@@ -219,19 +244,20 @@ def instantaneous_flow(
     p1_cmH2O: np.ndarray,
     p2_cmH2O: np.ndarray,
     hydraulics: Hydraulics,
-    smoothing_s: float = 0.5,
+    smoothing_s: float = 0.25,
     compliance: bool = True,
+    valve_delay_ticks: int = 0,
 ) -> np.ndarray:
     """Flow through the vessel at every tick, µL/min (module docstring).
 
     ``smoothing_s``: Savitzky-Golay span (quadratic) of the derivative. ``compliance``:
     remove the side compliances' storage and the leaks (False: Eq. A.1's syringe flow,
-    only smoothed).
+    only smoothed). ``valve_delay_ticks``: see :func:`valve_sign`.
     """
     t = np.asarray(t_s, float)
     if t.size < 5:
         raise InputError("t_s: expected at least 5 ticks for an instantaneous flow")
-    delta = valve_sign(valve)[:-1]
+    delta = valve_sign(valve, valve_delay_ticks)[:-1]
     dx = delta * (np.diff(np.asarray(x1_mm, float)) - np.diff(np.asarray(x2_mm, float)))
     volume_m3 = np.r_[0.0, np.cumsum(dx)] * hydraulics.plunger_area_mm2 / 2 * M_PER_MM**3
     if compliance:
@@ -364,6 +390,7 @@ def window_table(
     womersley_frequency_hz: float = float("nan"),
     compliance_correction: bool = True,
     min_dP_cmH2O: float = 0.1,
+    valve_delay_ticks: int = 0,
 ) -> pd.DataFrame:
     """The windows table (columns and units :data:`WINDOW_UNITS`).
 
@@ -373,6 +400,8 @@ def window_table(
     ``t_s`` (exposure, host clock), ``inner_diameter``, ``outer_diameter`` (µm); without
     it diameters and shear are NaN. ``womersley_frequency_hz``: the frequency of Wo.
     ``compliance_correction``: ``Q_mean`` = Eq. 9 - ``Q_storage`` (else Eq. 9 alone).
+    ``min_dP_cmH2O``: smallest |dP| with a vessel share. ``valve_delay_ticks``: see
+    :func:`valve_sign`.
     """
     t = ticks["t_s"].to_numpy()
     win = stage_windows(t, ticks["stage"].to_numpy(), window_s, min_fraction)
@@ -396,7 +425,9 @@ def window_table(
     out["valve_switches"] = changes[stop - 1] - changes[start]
     out["dP"] = window_means(ticks["dP"].to_numpy(), win)
     out["Pavg"] = window_means(ticks["Pavg"].to_numpy(), win)
-    q9 = eq9_flow(ticks["x1"], ticks["x2"], valve, win, hydraulics.plunger_area_mm2)
+    q9 = eq9_flow(
+        ticks["x1"], ticks["x2"], valve, win, hydraulics.plunger_area_mm2, valve_delay_ticks
+    )
     storage = storage_flow(ticks["p1"], ticks["p2"], t, win, hydraulics)
     out["Q_eq9"] = q9
     out["Q_storage"] = storage
@@ -419,9 +450,7 @@ def window_table(
     out["outer_diameter"] = outer
     mu, rho = hydraulics.viscosity_Pa_s, hydraulics.density_kg_m3
     out["tau_w"] = wall_shear_stress(out["Q_mean"], inner, mu)
-    out["tau_w_peak"] = (
-        window_peaks(ticks["tau_w_inst"], win) if "tau_w_inst" in ticks else np.nan
-    )
+    out["tau_w_peak"] = window_peaks(ticks["tau_w_inst"], win) if "tau_w_inst" in ticks else np.nan
     out["Re"] = reynolds_number(out["Q_mean"], inner, mu, rho)
     out["Wo"] = womersley_number(inner, womersley_frequency_hz, mu, rho)
     out["vessel_share"] = vessel_share(

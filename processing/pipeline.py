@@ -78,6 +78,9 @@ DEFAULT_FITS = tuple(
 """Linear and exponential fits of flow, shear stress and inner diameter against time, in
 every stage (the paper's Fig. 7 analysis)."""
 
+_FROM_CONTROL = ("stage", "dP_ref", "Pavg_ref", "dP", "Pavg", "p1", "p2", "x1", "x2", "valve")
+"""Control-stream columns copied into the ticks table."""
+
 FRAME_UNITS = {
     "frame_index": "1",
     "video_index": "1",
@@ -114,6 +117,14 @@ DESCRIPTIONS = {
     "tick": "control tick index",
     "stage": "protocol stage index",
     "stage_name": "protocol stage name",
+    "dP_ref": "reference P1 - P2",
+    "Pavg_ref": "reference (P1 + P2) / 2",
+    "p1": "pressure sensor 1, unfiltered",
+    "p2": "pressure sensor 2, unfiltered",
+    "x1": "stage 1 position (encoder)",
+    "x2": "stage 2 position (encoder)",
+    "valve": "1 while the valve is toggled (syringes swapped), as logged",
+    "confidence": "diameter tracking confidence, 0-1",
     "inner_diameter": "inner (luminal) diameter",
     "outer_diameter": "outer diameter",
     "Q_inst": "instantaneous vessel flow: encoders minus compliance storage, smoothed",
@@ -134,6 +145,7 @@ DESCRIPTIONS = {
     "Q_storage": "flow into the side compliances and leaks",
     "Q_mean": "mean vessel flow (Eq. 9 minus Q_storage, unless the correction is off)",
     "Q_peak": "largest-magnitude Q_inst in the window",
+    "Q_vessel": "flow through the vessel, side 1 to side 2",
     "diameter_coverage": "fraction of the window's frames with a diameter",
     "tau_w": "mean wall shear stress, Eq. 11 with Q_mean and the mean inner diameter",
     "tau_w_peak": "largest-magnitude tau_w_inst in the window",
@@ -210,13 +222,17 @@ class ProcessedRun:
             out / "columns.json",
             {
                 table: [
-                    {"name": c, "unit": self.units.get(table, {}).get(c, ""),
-                     "description": DESCRIPTIONS.get(c.removeprefix("true_"), "")
-                     + (" (simulator truth)" if c.startswith("true_") else "")}
+                    {
+                        "name": c,
+                        "unit": self.units.get(table, {}).get(c, ""),
+                        "description": _description(c),
+                    }
                     for c in df.columns
                 ]
                 for table, df in (
-                    ("frames", self.frames), ("ticks", self.ticks), ("windows", self.windows)
+                    ("frames", self.frames),
+                    ("ticks", self.ticks),
+                    ("windows", self.windows),
                 )
             },
         )
@@ -224,6 +240,13 @@ class ProcessedRun:
         self.to_datatree().to_netcdf(tmp, engine=NETCDF_ENGINE)
         tmp.replace(out / NETCDF_NAME)
         return out
+
+
+def _description(column: str) -> str:
+    base = DESCRIPTIONS.get(column.removeprefix("true_"))
+    if base is None:
+        return "diameter tracker output (elps.processing.diameter.COLUMNS_UNITS)"
+    return base + (" (simulator truth)" if column.startswith("true_") else "")
 
 
 def _json_default(obj: Any) -> Any:
@@ -278,11 +301,10 @@ def _latencies(
 
 
 def _error_stats(error_s: np.ndarray) -> dict[str, float]:
-    e = np.asarray(error_s, float)
-    e = e[np.isfinite(e)]
+    e = _finite(error_s)
     return {
-        "rms_s": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
-        "max_abs_s": float(np.max(np.abs(e))) if e.size else float("nan"),
+        "rms_s": _rms(e),
+        "max_abs_s": _max_abs(e),
         "mean_s": float(np.mean(e)) if e.size else float("nan"),
     }
 
@@ -342,8 +364,9 @@ def _frames_table(
         for name in tracked.columns:
             values = rows[name].to_numpy()
             table[name] = values.astype(float) if values.dtype == object else values
-        units.update({k: ("px" if um_per_px is None and v == "um" else v)
-                      for k, v in COLUMNS_UNITS.items()})
+        units.update(
+            {k: ("px" if um_per_px is None and v == "um" else v) for k, v in COLUMNS_UNITS.items()}
+        )
     if run.frame_truth is not None:
         truth = run.frame_truth.set_index("frame_index")
         matched = truth.reindex(table["frame_index"].to_numpy().astype(float))
@@ -369,7 +392,7 @@ def process_run(
     diameter: DiameterSource = "auto",
     fits: tuple[FitSpec, ...] = DEFAULT_FITS,
     compliance_correction: bool = True,
-    inst_smoothing_s: float = 0.5,
+    inst_smoothing_s: float = 0.25,
     womersley_frequency_hz: float | None = None,
     device_latency_s: float | None = None,
     camera_latency_s: float | None = None,
@@ -398,14 +421,10 @@ def process_run(
     ``settings``). ``progress``: show progress for long videos.
     """
     if diameter not in ("auto", "video", "truth", "none"):
-        raise InputError(
-            f"diameter: expected 'auto', 'video', 'truth' or 'none', got {diameter!r}"
-        )
+        raise InputError(f"diameter: expected 'auto', 'video', 'truth' or 'none', got {diameter!r}")
     run = read_run(path)
     notes = list(run.notes)
-    device_latency_s, camera_latency_s = _latencies(
-        run, device_latency_s, camera_latency_s, notes
-    )
+    device_latency_s, camera_latency_s = _latencies(run, device_latency_s, camera_latency_s, notes)
     control = run.control
     device = fit_clock(
         control["t_device_s"].to_numpy(),
@@ -422,31 +441,18 @@ def process_run(
         run, diameter, camera_latency_s, tracker or {}, progress, sync_report, notes
     )
     hydraulics = Hydraulics.from_protocol(run.protocol)
+    valve_delay = int(run.metadata.get("command_delay_ticks") or 0)
     ticks = pd.DataFrame(
         {
             "tick": control["tick"].to_numpy().astype(np.int64),
             "t_s": t_ticks,
             "t_arrival_s": control["t_host_s"].to_numpy(),
-            **{
-                name: control[name].to_numpy()
-                for name in ("stage", "dP_ref", "Pavg_ref", "dP", "Pavg", "p1", "p2", "x1", "x2",
-                             "valve")
-                if name in control
-            },
+            **{name: control[name].to_numpy() for name in _FROM_CONTROL if name in control},
         }
     )
     ticks["stage"] = ticks["stage"].astype(np.int64)
-    diam = frames if source in ("video", "truth") else None
-    if diam is None and run.truth is not None and diameter in ("auto", "truth"):
-        source = "truth (per tick)"
-        notes.append("no video: diameters are the simulator's true ones (per tick)")
-        diam = pd.DataFrame(
-            {
-                "t_s": run.truth["t_true_s"].to_numpy(),
-                "inner_diameter": run.truth["inner_diameter"].to_numpy(),
-                "outer_diameter": run.truth["outer_diameter"].to_numpy(),
-            }
-        )
+    diam, source = _diameters(run, frames, source, diameter, notes)
+    ticks["inner_diameter"] = ticks["outer_diameter"] = np.nan
     if diam is not None:
         aligned = to_ticks(
             diam["t_s"].to_numpy(),
@@ -455,24 +461,34 @@ def process_run(
             max_gap_s=max_frame_gap_s,
         )
         ticks["inner_diameter"], ticks["outer_diameter"] = aligned[:, 0], aligned[:, 1]
-    else:
-        ticks["inner_diameter"] = ticks["outer_diameter"] = np.nan
     ticks["Q_inst"] = instantaneous_flow(
-        t_ticks, ticks["x1"], ticks["x2"], ticks["valve"], ticks["p1"], ticks["p2"],
-        hydraulics, smoothing_s=inst_smoothing_s, compliance=compliance_correction,
+        t_ticks,
+        ticks["x1"],
+        ticks["x2"],
+        ticks["valve"],
+        ticks["p1"],
+        ticks["p2"],
+        hydraulics,
+        smoothing_s=inst_smoothing_s,
+        compliance=compliance_correction,
+        valve_delay_ticks=valve_delay,
     )
     ticks["tau_w_inst"] = wall_shear_stress(
         ticks["Q_inst"], ticks["inner_diameter"], hydraulics.viscosity_Pa_s
     )
+    wo_source = "given"
     if womersley_frequency_hz is None:
-        womersley_frequency_hz = (
-            dominant_frequency(diam["t_s"].to_numpy(), diam["inner_diameter"].to_numpy())
-            if diam is not None
-            else float("nan")
-        )
         wo_source = "dominant frequency of the inner diameter"
-    else:
-        wo_source = "given"
+        womersley_frequency_hz = float("nan")
+        if diam is not None:
+            womersley_frequency_hz = dominant_frequency(
+                diam["t_s"].to_numpy(), diam["inner_diameter"].to_numpy()
+            )
+        if not np.isfinite(womersley_frequency_hz):
+            notes.append(
+                "no dominant diameter frequency (no diameter, or a run under 100 s): Wo is "
+                "NaN; give womersley_frequency_hz"
+            )
     windows = window_table(
         ticks,
         hydraulics,
@@ -482,7 +498,10 @@ def process_run(
         stage_names=run.stage_names,
         womersley_frequency_hz=womersley_frequency_hz,
         compliance_correction=compliance_correction,
+        valve_delay_ticks=valve_delay,
     )
+    if windows.empty:
+        notes.append(f"no window: every stage is shorter than {min_fraction:g} x {window_s:g} s")
     window_units = dict(WINDOW_UNITS)
     tick_units = dict(TICK_UNITS)
     accuracy: dict[str, Any] = {}
@@ -501,6 +520,7 @@ def process_run(
         "min_fraction": min_fraction,
         "compliance_correction": compliance_correction,
         "inst_smoothing_s": inst_smoothing_s,
+        "valve_delay_ticks": valve_delay,
         "womersley_frequency_hz": womersley_frequency_hz,
         "womersley_frequency_source": wo_source,
         "device_latency_s": device_latency_s,
@@ -510,7 +530,7 @@ def process_run(
         "dropped_s": run.dropped_s,
         "notes": notes,
     }
-    for note in notes[len(run.notes):]:
+    for note in notes[len(run.notes) :]:
         log.warning("%s: %s", run.run_dir, note)
     processed = ProcessedRun(
         run_dir=run.run_dir,
@@ -527,6 +547,28 @@ def process_run(
     return processed
 
 
+def _diameters(
+    run: RunData, frames: pd.DataFrame, source: str, diameter: str, notes: list[str]
+) -> tuple[pd.DataFrame | None, str]:
+    """The diameter series (``t_s``, ``inner_diameter``, ``outer_diameter``) the windows
+    use, and its source: the frames, the simulator's per-tick truth, or none."""
+    if source in ("video", "truth"):
+        return frames, source
+    if run.truth is not None and diameter in ("auto", "truth"):
+        notes.append("no video: diameters are the simulator's true ones (per tick)")
+        series = pd.DataFrame(
+            {
+                "t_s": run.truth["t_true_s"].to_numpy(),
+                "inner_diameter": run.truth["inner_diameter"].to_numpy(),
+                "outer_diameter": run.truth["outer_diameter"].to_numpy(),
+            }
+        )
+        return series, "truth (per tick)"
+    if diameter == "truth":
+        raise InputError(f"{run.run_dir}: diameter='truth' but the run has no simulator truth")
+    return None, "none"
+
+
 def _add_truth(
     run: RunData,
     ticks: pd.DataFrame,
@@ -538,13 +580,20 @@ def _add_truth(
 ) -> None:
     """The simulator's truth beside the estimates: per tick and per window (``true_*``)."""
     truth = run.truth
-    for name, unit in (("t_true_s", "s"), ("Q_vessel", "uL/min"), ("inner_diameter", "um"),
-                       ("outer_diameter", "um"), ("tau_w", "dyn/cm2"), ("vessel_share", "1")):
+    for name, unit in (
+        ("t_true_s", "s"),
+        ("Q_vessel", "uL/min"),
+        ("inner_diameter", "um"),
+        ("outer_diameter", "um"),
+        ("tau_w", "dyn/cm2"),
+        ("vessel_share", "1"),
+    ):
         column = "true_t_s" if name == "t_true_s" else f"true_{name}"
         ticks[column] = truth[name].to_numpy()
         tick_units[column] = unit
-    win = windows[["tick_start", "tick_stop"]].rename(columns={"tick_start": "start",
-                                                               "tick_stop": "stop"})
+    win = windows[["tick_start", "tick_stop"]].rename(
+        columns={"tick_start": "start", "tick_stop": "stop"}
+    )
     windows["true_Q_mean"] = window_means(truth["Q_vessel"].to_numpy(), win)
     windows["true_Q_peak"] = window_peaks(truth["Q_vessel"].to_numpy(), win)
     if "true_inner_diameter" in frames and len(frames):
@@ -558,45 +607,69 @@ def _add_truth(
     windows["true_tau_w_peak"] = window_peaks(truth["tau_w"].to_numpy(), win)
     windows["true_vessel_share"] = window_means(truth["vessel_share"].to_numpy(), win)
     window_units.update(
-        true_Q_mean="uL/min", true_Q_peak="uL/min", true_inner_diameter="um",
-        true_tau_w="dyn/cm2", true_tau_w_peak="dyn/cm2", true_vessel_share="1",
+        true_Q_mean="uL/min",
+        true_Q_peak="uL/min",
+        true_inner_diameter="um",
+        true_tau_w="dyn/cm2",
+        true_tau_w_peak="dyn/cm2",
+        true_vessel_share="1",
     )
 
 
-def truth_accuracy(ticks: pd.DataFrame, windows: pd.DataFrame, min_flow_fraction: float = 0.05):
+def _finite(values: np.ndarray) -> np.ndarray:
+    v = np.asarray(values, float)
+    return v[np.isfinite(v)]
+
+
+def _rms(values: np.ndarray) -> float:
+    v = _finite(values)
+    return float(np.sqrt(np.mean(v**2))) if v.size else float("nan")
+
+
+def _max_abs(values: np.ndarray) -> float:
+    v = _finite(values)
+    return float(np.max(np.abs(v))) if v.size else float("nan")
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if np.isfinite(b) and b != 0 else float("nan")
+
+
+def truth_accuracy(
+    ticks: pd.DataFrame, windows: pd.DataFrame, min_flow_fraction: float = 0.05
+) -> dict[str, dict[str, float]]:
     """Estimates against the simulator's truth (tables with ``true_*`` columns).
 
     Windows: the error of ``Q_mean`` and ``Q_eq9`` against the true mean vessel flow,
     relative to the true flow over the windows whose true flow is at least
-    ``min_flow_fraction`` of the run's largest (``rel`` max and median), and relative to
-    that largest flow over all windows (``of_max``). Ticks: RMS error of ``Q_inst`` (µL/min
-    and relative to the RMS true flow) and the error of the windows' peak shear stress.
+    ``min_flow_fraction`` of the run's largest (``rel_max``, ``rel_median``), relative to
+    that largest flow over all windows (``of_max_max``), and in µL/min (``abs_rms_uL_min``).
+    Ticks: RMS error of ``Q_inst`` (µL/min, and relative to the RMS true flow). Windows' peak
+    shear stress: RMS error (dyn/cm²) and largest error relative to the largest true peak.
     """
-    out: dict[str, Any] = {}
+    out: dict[str, dict[str, float]] = {}
     q_true = windows["true_Q_mean"].to_numpy()
-    scale = float(np.nanmax(np.abs(q_true))) if len(q_true) else float("nan")
+    scale = _max_abs(q_true)
     big = np.abs(q_true) >= min_flow_fraction * scale
     for name in ("Q_eq9", "Q_mean"):
         err = windows[name].to_numpy() - q_true
-        rel = err[big] / np.abs(q_true[big])
+        rel = np.abs(err[big] / q_true[big])
         out[name] = {
             "windows": int(big.sum()),
-            "rel_max": float(np.nanmax(np.abs(rel))) if rel.size else float("nan"),
-            "rel_median": float(np.nanmedian(np.abs(rel))) if rel.size else float("nan"),
-            "of_max_max": float(np.nanmax(np.abs(err)) / scale) if err.size else float("nan"),
-            "abs_rms_uL_min": float(np.sqrt(np.nanmean(err**2))) if err.size else float("nan"),
+            "rel_max": _max_abs(rel),
+            "rel_median": float(np.median(_finite(rel))) if _finite(rel).size else float("nan"),
+            "of_max_max": _ratio(_max_abs(err), scale),
+            "abs_rms_uL_min": _rms(err),
         }
-    e = ticks["Q_inst"].to_numpy() - ticks["true_Q_vessel"].to_numpy()
-    rms_true = float(np.sqrt(np.nanmean(ticks["true_Q_vessel"].to_numpy() ** 2)))
+    q_err = ticks["Q_inst"].to_numpy() - ticks["true_Q_vessel"].to_numpy()
     out["Q_inst"] = {
-        "rms_uL_min": float(np.sqrt(np.nanmean(e**2))),
-        "rms_relative": float(np.sqrt(np.nanmean(e**2)) / rms_true) if rms_true else float("nan"),
+        "rms_uL_min": _rms(q_err),
+        "rms_relative": _ratio(_rms(q_err), _rms(ticks["true_Q_vessel"].to_numpy())),
     }
     peak_err = windows["tau_w_peak"].to_numpy() - windows["true_tau_w_peak"].to_numpy()
-    tau_scale = float(np.nanmax(np.abs(windows["true_tau_w_peak"].to_numpy())))
     out["tau_w_peak"] = {
-        "rms_dyn_cm2": float(np.sqrt(np.nanmean(peak_err**2))),
-        "max_of_max": float(np.nanmax(np.abs(peak_err)) / tau_scale) if tau_scale else float("nan"),
+        "rms_dyn_cm2": _rms(peak_err),
+        "max_of_max": _ratio(_max_abs(peak_err), _max_abs(windows["true_tau_w_peak"].to_numpy())),
     }
     return out
 

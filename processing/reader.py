@@ -119,7 +119,9 @@ def _check_columns(table: pd.DataFrame, required: tuple[str, ...], path: Path) -
         )
 
 
-def _finite_rows(table: pd.DataFrame, columns: tuple[str, ...], path: Path, notes: list) -> pd.DataFrame:
+def _finite_rows(
+    table: pd.DataFrame, columns: tuple[str, ...], path: Path, notes: list[str]
+) -> pd.DataFrame:
     good = np.isfinite(table[list(columns)].to_numpy()).all(axis=1)
     if not good.all():
         _note(notes, f"{path}: dropped {int((~good).sum())} record(s) with non-finite values")

@@ -59,7 +59,8 @@ class ClockFit:
     the host, ppm. ``offset_s``: clock reading at host time 0 of the event. Residuals are
     arrival minus the fitted line, s, over the inliers: ``residual_median_s``,
     ``residual_rms_s`` (about the line), ``residual_p99_s``, ``residual_min_s``,
-    ``residual_max_s``; ``n_points`` used, ``n_outliers`` rejected.
+    ``residual_max_s``; ``n_points`` used, ``n_outliers`` rejected. ``clock_unit``: "s", or
+    "frame" for a frame counter (then ``rate`` is the frame period, s).
     """
 
     name: str
@@ -75,6 +76,7 @@ class ClockFit:
     residual_p99_s: float
     residual_min_s: float
     residual_max_s: float
+    clock_unit: str = "s"
 
     def line(self, clock_s: np.ndarray | float) -> np.ndarray:
         """The fitted line at clock readings ``clock_s`` (host s, latency not removed)."""
@@ -95,7 +97,10 @@ class ClockFit:
         return self.clock_ref_s + (self.latency_s - self.host_ref_s) / self.rate
 
     def as_dict(self) -> dict[str, float | int | str]:
-        """Plain dict of the fit, with ``drift_ppm`` and ``offset_s``."""
+        """Plain dict of the fit, with ``drift_ppm`` and ``offset_s`` (for a frame counter,
+        ``clock_unit`` "frame", ``frame_period_s`` instead)."""
+        if self.clock_unit == "frame":
+            return {**asdict(self), "frame_period_s": self.rate}
         return {**asdict(self), "drift_ppm": self.drift_ppm, "offset_s": self.offset_s}
 
 
@@ -128,8 +133,9 @@ def _lower_envelope(x: np.ndarray, r: np.ndarray) -> tuple[float, float]:
     xm = float(x.mean())
     scale = float(np.ptp(x)) or 1.0
     u = (x - xm) / scale
-    bins = np.minimum(((u - u.min()) / (np.ptp(u) or 1.0) * _ENVELOPE_BINS).astype(int),
-                      _ENVELOPE_BINS - 1)
+    bins = np.minimum(
+        ((u - u.min()) / (np.ptp(u) or 1.0) * _ENVELOPE_BINS).astype(int), _ENVELOPE_BINS - 1
+    )
     order = np.lexsort((r, bins))
     first = order[np.r_[True, np.diff(bins[order]) != 0]]
     res = linprog(
@@ -155,6 +161,7 @@ def fit_clock(
     latency_s: float = 0.0,
     outlier_mad: float = 8.0,
     min_scale_s: float = 1e-6,
+    clock_unit: str = "s",
 ) -> ClockFit:
     """Fit host arrival times ``host_s`` against a clock's readings ``clock_s`` (both (n,) s).
 
@@ -164,7 +171,8 @@ def fit_clock(
     (floored at ``min_scale_s``) from the Siegel line are rejected first: for ``lower``
     only early ones (a delay cannot be negative; long delays are legitimate), for
     ``robust_ls`` both sides. ``latency_s``: the fixed part of the delay (s), subtracted by
-    :meth:`ClockFit.to_host`. Non-finite pairs are ignored.
+    :meth:`ClockFit.to_host`. ``clock_unit``: "s", or "frame" when ``clock_s`` is a frame
+    counter. Non-finite pairs are ignored.
     """
     if method not in ("lower", "robust_ls"):
         raise InputError(f"method: expected 'lower' or 'robust_ls', got {method!r}")
@@ -199,6 +207,7 @@ def fit_clock(
         residual_p99_s=float(np.percentile(residual, 99)),
         residual_min_s=float(residual.min()),
         residual_max_s=float(residual.max()),
+        clock_unit=clock_unit,
     )
 
 
@@ -255,7 +264,9 @@ def fit_frames(
     """
     index = np.asarray(frame_index, float)
     dropped = dropped_frame_count(index)
-    counter = fit_clock(index, t_camera_s, name="camera counter", method="robust_ls")
+    counter = fit_clock(
+        index, t_camera_s, name="camera counter", method="robust_ls", clock_unit="frame"
+    )
     period_s = 1.0 / fps if fps else counter.rate
     if counter.residual_rms_s > REGULAR_JITTER_FRACTION * period_s:
         log.warning(
