@@ -245,10 +245,12 @@ def identify(
 
     Returns
     -------
-    StateSpaceModel with G, H, C, D, Ts and the innovation gain K (n, p). ``meta`` holds
-    ``identification``: method, horizon, initial state x0 of the estimation record,
-    innovation covariance, PEM cost of both steps, whether the refinement was kept, and the
-    fits on the estimation data.
+    StateSpaceModel with G, H, C, D, Ts and the innovation gain K (n, p) (None with
+    ``focus="simulation"``). ``meta["identification"]`` holds method, focus, horizon, the
+    initial state x0 of the estimation record, the innovation covariance, the PEM criterion
+    of both steps (mean squared prediction error whitened by the subspace estimate's
+    innovation covariance, so the subspace estimate scores p), whether the refinement was
+    kept, and the fits (%) on the estimation data.
 
     Raises
     ------
@@ -257,9 +259,9 @@ def identify(
         short for, or inputs that are not persistently exciting.
     """
     u, y = _check_signals(u, y)
-    if not (np.isfinite(Ts) and Ts > 0):
+    if not (isinstance(Ts, (int, float, np.number)) and np.isfinite(Ts) and Ts > 0):
         raise InputError(f"sample time Ts must be a finite number > 0 s, got {Ts!r}")
-    if int(order) != order or order < 1:
+    if not isinstance(order, (int, np.integer)) or order < 1:
         raise InputError(f"model order must be an integer >= 1, got {order!r}")
     if x0 not in ("estimate", "zero"):
         raise InputError(f"x0 must be 'estimate' or 'zero', got {x0!r}")
@@ -486,8 +488,6 @@ def _warn_if_poor(model: StateSpaceModel, fits: Comparison) -> None:
             stacklevel=3,
         )
 
-
-# --------------------------------------------------------------------------------------------
 
 # --------------------------------------------------------------------------------------------
 # Model parameters and the predictor's sensitivities
@@ -748,7 +748,7 @@ class _Subspace:
                 f"subspace estimate is unstable (largest pole magnitude {radius:.4f}); "
                 "reflecting its unstable poles into the unit circle and refitting H, D, x0",
                 RuntimeWarning,
-                stacklevel=4,
+                stacklevel=3,
             )
             G = _reflect_poles(G)
         zero = _Realisation(G, np.zeros((n, m)), C, np.zeros((p, m)), np.zeros((n, p)), np.zeros(n))

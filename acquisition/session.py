@@ -35,7 +35,7 @@ from elps.acquisition.protocol import (
     sample_protocol_path,
 )
 from elps.acquisition.rig import linear_model
-from elps.acquisition.sim import SimBackend
+from elps.acquisition.sim import FRAME_READOUT_S, SimBackend
 from elps.acquisition.uno32 import Uno32Backend, Uno32Port, run_board_mpc
 from elps.acquisition.vessel import draw_vessel, poiseuille_resistance
 from elps.acquisition.waveforms import Table
@@ -245,7 +245,9 @@ def acquire(
             "runs_on": "board (compiled in)" if rig is None else "host",
         },
         "vessel_properties": vessel_properties,
-        "camera": cam.model_dump() if record_video else None,
+        "camera": {**cam.model_dump(), "readout_latency_s": FRAME_READOUT_S}
+        if record_video
+        else None,
     }
     writer = RunWriter(
         run_dir,

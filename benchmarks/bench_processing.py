@@ -18,6 +18,7 @@ minute and 1.8 GB of video, removed afterwards).
 from __future__ import annotations
 
 import argparse
+import logging
 import shutil
 import sys
 import tempfile
@@ -206,6 +207,7 @@ def main() -> None:
     parser.add_argument("--run", type=Path, default=None, help="an existing fig7_ramp run dir")
     parser.add_argument("--plot", type=Path, default=None, help="save the ramp figure here")
     args = parser.parse_args()
+    logging.basicConfig(level=logging.ERROR)  # the runs' notes are expected here
     tmp = Path(tempfile.mkdtemp(prefix="elps-bench-processing-"))
     try:
         run = args.run

@@ -289,10 +289,6 @@ def _latencies(
         camera = run.metadata.get("camera") or {}
         if "readout_latency_s" in camera:
             camera_latency_s = float(camera["readout_latency_s"])
-        elif run.metadata.get("backend") == "sim":
-            from elps.acquisition.sim import FRAME_READOUT_S
-
-            camera_latency_s = FRAME_READOUT_S
         else:
             camera_latency_s = 0.0
             if run.frames is not None:
