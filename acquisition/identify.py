@@ -14,14 +14,17 @@ with e white. The one-step predictor is x̂[k+1] = (G - K C) x̂[k] + (H - K D) 
 1. Subspace step (MOESP / N4SID / CVA weightings of one LQ-based algorithm, Van Overschee &
    De Moor 1996, Katayama 2005): block Hankel matrices of ``horizon`` past and future samples,
    an LQ factorisation, an SVD giving the extended observability matrix, (G, C) from its shift
-   invariance, (H, D, x0) by linear least squares on the simulation error, and K from the
-   state-sequence residual covariances through the filter Riccati equation.
-2. PEM step: ``scipy.optimize.least_squares`` on the whitened one-step prediction errors with
-   (G, H, C, K, x0) free (D too when asked), fully parametrised with data-driven local
-   coordinates (DDLC: steps orthogonal to the similarity orbit, McKelvey et al. 2004) and
-   analytic sensitivities of the predictor for the Jacobian. Steps that make G or G - K C
-   unstable are refused inside the optimiser; a result worse than the subspace estimate is
-   rejected.
+   invariance (unstable poles reflected into the unit circle, with a warning), (H, D) by
+   linear least squares on the simulation error, K from the state-sequence residual
+   covariances through the filter Riccati equation (kept only if it predicts better than
+   K = 0), x0 by least squares.
+2. PEM step: ``scipy.optimize.least_squares`` (Levenberg-Marquardt) on the whitened one-step
+   prediction errors with (G, H, C, K, x0) free (D too when asked), fully parametrised with
+   data-driven local coordinates (DDLC: steps orthogonal to the similarity orbit, McKelvey,
+   Helmersson & Ribarits 2004) and analytic sensitivities of the predictor for the Jacobian.
+   Steps that make G or G - K C unstable are refused inside the optimiser; a result no
+   better than the subspace estimate is rejected. ``focus="simulation"`` fixes K = 0 and so
+   minimises the free-simulation error instead (an output-error model).
 
 Signals are used as given (no mean removal); remove means or offsets before identifying.
 """
@@ -54,6 +57,9 @@ _RANK_RTOL = 1e-9
 
 _BARRIER_RESIDUAL = 1e100
 """Residual returned for a step to an unstable model, so that the solver refuses the step."""
+
+_CHUNK_SAMPLES = 8192
+"""State recursions over longer records run in chunks of this many samples."""
 
 _MIN_COLUMNS_PER_ROW = 2
 """The Hankel matrices need at least this many columns per row for a usable LQ factorisation."""
@@ -118,14 +124,13 @@ def predict(
     """
     u, y = _check_signals(u, y)
     _check_model_data(model, u, y)
-    if int(k) != k or k < 1:
+    if not isinstance(k, (int, np.integer)) or k < 1:
         raise InputError(f"prediction horizon k must be an integer >= 1, got {k!r}")
-    k = int(k)
     real = _Realisation.of(model, x0)
     _check_stable(real.G - real.K @ real.C, "model predictor (G - K C)")
     x_pred, _ = real.innovations(u, y)
     Hu = u @ model.H.T
-    for _ in range(k - 1):
+    for _ in range(min(k - 1, u.shape[0])):  # beyond N steps all of it is free simulation
         x_pred = np.vstack([real.x0, x_pred[:-1] @ model.G.T + Hu[:-1]])
     return x_pred @ model.C.T + u @ model.D.T
 
@@ -272,6 +277,8 @@ def identify(
     if horizon is None:
         horizon = _default_horizon(order, y.shape[1])
     horizon = _check_horizon(horizon, order, u, y)
+    for j in np.flatnonzero(np.ptp(y, axis=0) == 0):
+        raise InputError(f"output y[:, {j}] is constant: there is nothing to identify")
     free = _free_blocks(estimate_D, x0 == "estimate", focus == "prediction")
 
     real = _Subspace.of(u, y, horizon, method).realisation(order, u, y, free)
@@ -430,7 +437,7 @@ def _check_horizon(horizon: int, order: int, u: np.ndarray, y: np.ndarray) -> in
     """Validate the horizon against the order and record length; check input excitation."""
     N, m = u.shape
     p = y.shape[1]
-    if int(horizon) != horizon or horizon < 1:
+    if not isinstance(horizon, (int, np.integer)) or horizon < 1:
         raise InputError(f"horizon must be an integer >= 1, got {horizon!r}")
     horizon = int(horizon)
     if horizon * p < order + p:
@@ -617,13 +624,22 @@ def _recursion(F: np.ndarray, drive: np.ndarray, s0: np.ndarray) -> np.ndarray:
     -------
     (N + 1, n) or (N + 1, q, n) states.
 
-    Runs in two levels to keep Python loops short: the N samples are cut into about √N blocks
-    of L samples; each block's response from rest is computed for all blocks at once (L
-    vectorised steps), then the block starts are chained with F^L (N / L steps), then each
-    block's free response from its start is added (L vectorised steps). The arithmetic is that
-    of the plain recursion, regrouped.
+    Long records run in chunks of ``_CHUNK_SAMPLES`` to bound the temporaries, each chunk in
+    two levels to keep Python loops short: its N samples are cut into about √N blocks of L
+    samples; each block's response from rest is computed for all blocks at once (L vectorised
+    steps), then the block starts are chained with F^L (N / L steps), then each block's free
+    response from its start is added (L vectorised steps). The arithmetic is that of the
+    plain recursion, regrouped.
     """
-    N, shape, n = drive.shape[0], drive.shape[1:], F.shape[0]
+    N = drive.shape[0]
+    if N > _CHUNK_SAMPLES:
+        s = np.empty((N + 1, *drive.shape[1:]))
+        s[0] = s0
+        for start in range(0, N, _CHUNK_SAMPLES):
+            stop = min(start + _CHUNK_SAMPLES, N)
+            s[start : stop + 1] = _recursion(F, drive[start:stop], s[start])
+        return s
+    shape, n = drive.shape[1:], F.shape[0]
     L = max(1, math.isqrt(N))
     blocks = -(-N // L)
     padded = np.zeros((blocks * L, *shape))
@@ -784,10 +800,10 @@ class _Subspace:
             P = scipy.linalg.solve_discrete_are(real.G.T, real.C.T, Q, R, s=S)
             K = (real.G @ P @ real.C.T + S) @ np.linalg.inv(real.C @ P @ real.C.T + R)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            logger.warning("Riccati equation for K failed (%s); starting from K = 0", exc)
+            logger.info("Riccati equation for K failed (%s); starting from K = 0", exc)
             return np.zeros((n, p))
         if real.replace(K=K).radius() >= 1.0:
-            logger.warning("subspace K gives an unstable predictor; starting from K = 0")
+            logger.info("subspace K gives an unstable predictor; starting from K = 0")
             return np.zeros((n, p))
         return K
 
@@ -823,11 +839,13 @@ def _refine(
     max_nfev: int,
     max_passes: int = 4,
 ) -> tuple[_Realisation, float, str]:
-    """Minimise the whitened one-step prediction error; returns (realisation, cost, status).
+    """Minimise the whitened one-step prediction errors (the simulation errors when K is not
+    free); returns (realisation, cost, status).
 
-    Each pass re-centres the DDLC chart at the current estimate and runs a trust-region
-    least-squares solve; steps to an unstable G or G - K C get infinite residuals, which the
-    solver refuses.
+    Each pass re-centres the DDLC chart at the current estimate and runs a Levenberg-Marquardt
+    solve (MINPACK through ``least_squares``) with the analytic Jacobian; a step to an unstable
+    G or G - K C gets huge residuals, which the solver refuses. Passes continue while one
+    ends on ``max_nfev`` and still improves.
     """
     cost_start = _cost(start, weight, u, y)
     best, best_cost = start, cost_start
@@ -850,12 +868,15 @@ def _refine(
             max_nfev=max_nfev,
         )
         cost = 2.0 * sol.cost / u.shape[0]
-        logger.info("PEM pass: cost %.6g -> %.6g (%s, %d evaluations)",
-                    best_cost, cost, sol.message, sol.nfev)
-        if not cost < best_cost:
+        candidate = base.moved(dirs, sol.x)
+        logger.info(
+            "PEM pass: cost %.6g -> %.6g (%s, %d evaluations)",
+            best_cost, cost, sol.message, sol.nfev,
+        )
+        if not (cost < best_cost and candidate.radius() < 1.0):
             break
         gain = (best_cost - cost) / best_cost
-        best, best_cost = base.moved(dirs, sol.x), cost
+        best, best_cost = candidate, cost
         if gain < 1e-6 or sol.status != 0:
             break
     if best is start:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import warnings
 from pathlib import Path
@@ -113,6 +114,14 @@ def test_predict_without_K_is_free_simulation_and_one_step_is_exact_on_clean_dat
     assert np.allclose(predict(true, u, noisy, 1, x0), y)  # K = None: noise never enters
 
 
+def test_prediction_over_a_long_record_matches_the_plain_recursion():
+    true = random_system()
+    rng = np.random.default_rng(11)
+    u = rng.standard_normal((20_000, 2))  # several chunks of the internal recursion
+    x0 = rng.standard_normal(6)
+    assert np.allclose(predict(true, u, np.zeros((20_000, 2)), 1, x0), true.simulate(u, x0)[0])
+
+
 def test_k_step_prediction_matches_kalman_filter_then_open_loop():
     true = random_system()
     rng = np.random.default_rng(3)
@@ -149,9 +158,9 @@ def test_random_system_poles_and_frequency_response_recovered(random_case):
     true, (_, _, u_val, y_val), _, ref = random_case
     est = np.sort_complex(ref.poles())
     for pole in true.poles():
-        assert np.min(np.abs(est - pole)) < 0.01
+        assert np.min(np.abs(est - pole)) < 5e-3
     err = np.abs(frequency_response(ref) - frequency_response(true))
-    assert err.max() / np.abs(frequency_response(true)).max() < 0.03
+    assert err.max() / np.abs(frequency_response(true)).max() < 0.01
     assert np.all(compare(ref, u_val, y_val).fit_simulation_percent >= 95.0)
 
 
@@ -163,8 +172,8 @@ def test_rig_model_identified_from_the_papers_excitation(rig_case):
     assert np.all(compare(sub, u_val, y_val).fit_simulation_percent >= 90.0)
     est = ref.poles()
     for pole in true.poles():  # including the slow 0.9985 mode and the 18 Hz pairs
-        assert np.min(np.abs(est - pole)) < 2e-3
-    assert np.allclose(ref.dc_gain(), true.dc_gain(), rtol=0.05)
+        assert np.min(np.abs(est - pole)) < 1e-3
+    assert np.allclose(ref.dc_gain(), true.dc_gain(), rtol=0.01)
 
 
 @pytest.mark.parametrize("case", ["random_case", "rig_case"])
@@ -254,8 +263,6 @@ def test_order_selection_and_singular_values(random_case):
 
 
 def test_metadata_is_json_ready(random_case):
-    import json
-
     _, _, _, ref = random_case
     info = json.loads(json.dumps(ref.meta))["identification"]
     assert info["method"] == "cva" and info["horizon"] == 10 and len(info["x0"]) == 6
@@ -339,6 +346,10 @@ def test_inputs_that_do_not_excite_are_named(data):
     dependent[:, 1] = 2.0 * u[:, 0]
     with pytest.raises(InputError, match=r"input u\[:, 1\] .* depends linearly on inputs 0\.\.0"):
         identify(dependent, y, 0.01, 2)
+    flat = y.copy()
+    flat[:, 0] = 1.0
+    with pytest.raises(InputError, match=r"output y\[:, 0\] is constant"):
+        identify(u, flat, 0.01, 2)
     sine = np.column_stack([np.sin(0.3 * np.arange(500)), u[:, 1]])
     with pytest.raises(InputError, match=r"u\[:, 0\] is not persistently exciting of order 20"):
         identify(sine, y, 0.01, 2)
