@@ -2,10 +2,10 @@
 
 For each protocol, the true pressures (simulator ground truth) against the references, over
 the whole run after the first second, and outside valve-switch transients (from each valve
-toggle for ``TRANSIENT_S``). Also the transients' peak error and how long the error stays
-above 0.1 cmH2O after a toggle. Both controller models are reported: the simulated rig's own
-small-signal model ('rig', the default on the sim backend) and the authors' identified model
-('reference').
+toggle for ``TRANSIENT_S``). Also the transients' peak error and how long the dP error stays
+more than 0.1 cmH2O away from its level of the 2 s before the toggle. Both controller models
+are reported: the simulated rig's own small-signal model ('rig', the default on the sim
+backend) and the authors' identified model ('reference').
 
     python benchmarks/bench_tracking.py [--protocols fig4_triad fig5_invivo ...]
 """
@@ -39,7 +39,8 @@ def tracking_errors(ds) -> dict[str, float]:
     durations = []
     for k in toggles:
         transient[k : k + n_tr] = True
-        above = np.flatnonzero(np.abs(err[k : k + 4 * n_tr, 0]) > 0.1)
+        baseline = np.median(err[max(0, k - 4 * n_tr) : k, 0]) if k else 0.0
+        above = np.flatnonzero(np.abs(err[k : k + 4 * n_tr, 0] - baseline) > 0.1)
         durations.append((above[-1] + 1) / rate if len(above) else 0.0)
 
     def rms(mask):
