@@ -9,7 +9,8 @@ Prints five tables:
    shared machine the CPU rate moves less with other load);
 2. accuracy on simulated frames (elps.acquisition.camera.render_frame, known diameters)
    across noise, blur and drift levels (the drift's full +-amplitude swept): outer / inner
-   RMS error, bias and worst error, pixels;
+   RMS error, bias and worst error, pixels, and the outer RMS error if the layers that
+   :func:`outer_layer` (wrongly) finds on these frames were counted in;
 3. hard synthetic frames: render_frame output with a dissection pin lying near the wall,
    air bubbles on and inside the wall, and focus drift (extra blur rising over the sequence),
    each alone and all together: outer / inner RMS error, pixels, and speed;
@@ -17,15 +18,16 @@ Prints five tables:
    VasoTracker 2's own output on the same frames: median outer / inner diameter, the
    constriction's timing and depth, the inner diameter at full constriction; VasoTracker's
    edge rule (:func:`vasotracker_rule`) rerun on the frames with its default and with a
-   narrow boxcar; and the outer skirt (:func:`outer_skirt_px`): how far the profile stays
-   below the background beyond a blurred step of the edge's own width;
+   narrow boxcar; the faint layer outside the outer edges (:func:`outer_layer`) on the real
+   and on simulated frames, and the real outer diameter if that layer were counted in;
 5. VasoTracker's edge rule on simulated frames (known diameters), against its boxcar width.
 
 Run: python benchmarks/bench_diameter.py [--frames N]
 
-The artefact functions (``add_pin``, ``add_bubbles``, ``defocus``, ``hard_frames``) post-process
-render_frame output; tests/processing/test_diameter.py and figure_diameter_overlay.py use them
-and the two analysis functions too.
+The artefact functions (``add_pin``, ``add_bubbles``, ``add_outer_layer``, ``defocus``,
+``hard_frames``) post-process render_frame output; tests/processing/test_diameter.py and
+figure_diameter_overlay.py use them and the two analysis functions (``vasotracker_rule``,
+``outer_layer``) too.
 """
 
 from __future__ import annotations
@@ -41,7 +43,6 @@ import cv2
 import numpy as np
 import pandas as pd
 from scipy.ndimage import gaussian_filter1d, uniform_filter1d
-from scipy.special import ndtri
 
 from elps.acquisition.camera import edge_positions_px, render_frame
 from elps.acquisition.config import CameraConfig
@@ -258,24 +259,28 @@ def vasotracker_rule(
     return rows, edges, mean
 
 
-@dataclass(frozen=True)
-class OuterSkirt:
-    """Per outer edge (2 walls: low, high; n frames; L lines), from :func:`outer_skirt_px`.
+LAYER_OFFSETS_PX = np.arange(-1.0, 13.0)
+"""Where :func:`outer_layer` samples each line's edge lobe: px outside the outer edge."""
+_LAYER_SIGMAS_PX = np.arange(0.8, 6.01, 0.1)
+_LAYER_WIDTHS_PX = np.arange(0.0, 10.01, 0.25)
 
-    ``skirt_px``: distance outside the edge over which the profile stays below the background
-    beyond what a blurred step of the edge's own width explains; ``return_px``: distance from
-    the edge to where the profile is back at the background; ``blur_sigma_px``: the step's
-    blur, from the slope at the edge; ``background_grey`` / ``background_slope`` (grey per
-    pixel, outwards) and ``contrast_grey`` (background minus wall, twice the drop to the edge)
-    describe the step. NaN where a line has no edge or its background window leaves the ROI.
+
+@dataclass(frozen=True)
+class OuterLayer:
+    """A faint tissue layer outside the outer edges, per wall (2: low, high) and frame (n).
+
+    ``contrast_ratio``: the layer's contrast over the wall step's (the two lobes' amplitude
+    ratio); ``width_px``: from the tracker's outer edge out to the layer's own edge;
+    ``blur_sigma_px``: width of the fitted lobes (the image blur and the derivative filter);
+    ``fit_gain``: 1 - SSE(edge and layer) / SSE(edge alone); ``found``: the layer is there
+    and resolved (contrast ratio, width in blur sigmas and fit gain above the thresholds).
     """
 
-    skirt_px: np.ndarray
-    return_px: np.ndarray
+    contrast_ratio: np.ndarray
+    width_px: np.ndarray
     blur_sigma_px: np.ndarray
-    background_grey: np.ndarray
-    background_slope: np.ndarray
-    contrast_grey: np.ndarray
+    fit_gain: np.ndarray
+    found: np.ndarray
 
 
 def _band_profiles(frames: np.ndarray, edges: LineEdges) -> np.ndarray:
@@ -289,93 +294,98 @@ def _band_profiles(frames: np.ndarray, edges: LineEdges) -> np.ndarray:
     return np.stack(bands, axis=1)
 
 
-def _at(values: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """``values`` (..., X) linearly interpolated at sample ``position`` (...)."""
-    i = np.clip(np.floor(position), 0, values.shape[-1] - 2).astype(np.intp)[..., None]
-    frac = position[..., None] - i
-    lo, hi = (np.take_along_axis(values, i + k, axis=-1) for k in (0, 1))
-    return (lo + frac * (hi - lo))[..., 0]
+def _nanmedian_lines(values: np.ndarray) -> np.ndarray:
+    """Median over axis 1 of (n, L, T) ``values`` ignoring NaN; NaN where a frame has none."""
+    out = np.full((values.shape[0], values.shape[2]), np.nan)
+    some = np.isfinite(values).any(axis=(1, 2))
+    out[some] = np.nanmedian(values[some], axis=1)
+    return out
 
 
-def outer_skirt_px(
+def _two_lobe_fit(lobe: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Least-squares fits of pooled edge lobes ``lobe`` (m, T) sampled at LAYER_OFFSETS_PX:
+    one Gaussian lobe at 0 of width sigma, and that plus a second lobe of the same width at
+    w (grid search over sigma and w, amplitudes by linear least squares).
+    Returns (amplitude ratio, w, sigma, SSE two lobes, SSE one lobe), each (m,)."""
+    t, sig, wid = LAYER_OFFSETS_PX, _LAYER_SIGMAS_PX, _LAYER_WIDTHS_PX
+    main = np.exp(-(t**2) / (2 * sig[:, None] ** 2))  # (S, T)
+    layer = np.exp(-((t - wid[:, None]) ** 2)[None] / (2 * sig[:, None, None] ** 2))  # (S, W, T)
+    b_main = lobe @ main.T  # (m, S)
+    a_mm = (main**2).sum(axis=1)
+    sse_one = ((lobe**2).sum(axis=1)[:, None] - b_main**2 / a_mm).min(axis=1)
+    b_layer = np.einsum("mt,swt->msw", lobe, layer)
+    a_ll, a_ml = (layer**2).sum(axis=-1), (main[:, None] * layer).sum(axis=-1)
+    det = a_mm[:, None] * a_ll - a_ml**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        amp_main = (a_ll * b_main[..., None] - a_ml * b_layer) / det
+        amp_layer = (a_mm[:, None] * b_layer - a_ml * b_main[..., None]) / det
+        sse = (lobe**2).sum(axis=1)[:, None, None] - amp_main * b_main[..., None]
+        sse -= amp_layer * b_layer
+    sse = np.where(np.isfinite(sse) & (amp_layer > 0) & (amp_main > 0), sse, np.inf)
+    best = sse.reshape(len(lobe), -1).argmin(axis=1)
+    i, j = np.unravel_index(best, sse.shape[1:])
+    m = np.arange(len(lobe))
+    ratio = amp_layer[m, i, j] / amp_main[m, i, j]
+    return ratio, wid[j], sig[i], sse[m, i, j], sse_one
+
+
+def outer_layer(
     frames: np.ndarray,
     edges: LineEdges,
-    noise_k: float = 3.0,
-    background_px: tuple[int, int] = (12, 30),
     edge_sigma_px: float = 1.5,
-) -> OuterSkirt:
-    """Whether there is tissue outside the tracker's outer edges: how far the profile stays
-    darker than the background beyond a blurred step with the edge's own width.
+    min_contrast_ratio: float = 0.08,
+    min_width_sigmas: float = 1.5,
+    min_fit_gain: float = 0.5,
+) -> OuterLayer:
+    """Is there fainter tissue outside the tracker's outer edges (an adventitia), and where
+    does it end? Per frame and wall, from the edge lobes of all scan lines.
 
-    On each scan line of ``edges`` (:func:`detect_edges` on ``frames``), walking outwards from
-    the outer edge in the line's band profile: the background is a straight line fitted from
-    ``background_px[0]`` to ``background_px[1]`` pixels outside the edge; the step's contrast
-    C is twice the drop from the background to the edge (the edge is the half-level point);
-    its blur sigma_b follows from the slope at the edge, g0 = C / (sqrt(2 pi) sigma), sigma^2 =
-    sigma_b^2 + ``edge_sigma_px``^2 (the Gaussian derivative measuring it). The profile comes
-    back to within tol = ``noise_k`` noise sigmas of the background at a distance d from the
-    edge (sub-pixel, by linear interpolation); a blurred step does so at
-    sigma_b Phi^-1(1 - tol / C). The skirt is d minus that: 0 for a sharp boundary blurred by
-    any amount, the width of any fainter tissue outside the edge otherwise.
+    On each scan line of ``edges`` (:func:`detect_edges` on ``frames``), the profile's
+    Gaussian derivative (``edge_sigma_px``) is sampled at LAYER_OFFSETS_PX outside the outer
+    edge and divided by its value at the edge; the median over the lines is the wall's lobe.
+    A sharp boundary blurred by any amount gives one Gaussian lobe centred on the edge; a
+    fainter layer outside it adds a second lobe, centred on the layer's own edge. Both are
+    fitted (:func:`_two_lobe_fit`); the layer counts as found where its contrast ratio is at
+    least ``min_contrast_ratio``, its width at least ``min_width_sigmas`` lobe widths (a
+    narrower one is not resolved from the edge's own blur) and the second lobe removes at least
+    ``min_fit_gain`` of the one-lobe misfit.
     """
     profiles = _band_profiles(frames, edges)
-    n, n_lines, width = profiles.shape
-    second = np.abs(np.diff(profiles, 2, axis=-1)).reshape(n, -1)
-    tol = noise_k * 1.4826 * np.median(second, axis=1)[:, None] / np.sqrt(6)
+    n, _, width = profiles.shape
     slope = gaussian_filter1d(profiles, edge_sigma_px, axis=-1, order=1, mode="nearest")
     sample = edges.geometry.cross_start_px + 0.5  # image position of sample 0's centre
-    out = {name: np.full((2, n, n_lines), np.nan) for name in OuterSkirt.__dataclass_fields__}
-    near, far = background_px
+    reach = LAYER_OFFSETS_PX.max() + 1
+    at_zero = int(np.flatnonzero(LAYER_OFFSETS_PX == 0)[0])
+    lobes = []
     for wall, position in enumerate((edges.outer_low_px, edges.outer_high_px)):
         # u: sample index running inwards from the outside of this wall.
         if wall == 0:
-            profile, falling, edge = profiles, -slope, position - sample
+            falling, edge = -slope, position - sample
         else:
-            profile, falling = profiles[..., ::-1], slope[..., ::-1]
-            edge = width - 1 - (position - sample)
-        ok = np.isfinite(edge) & (np.floor(np.nan_to_num(edge)) - far + 1 >= 0)
-        edge = np.where(ok, edge, far + 1.0)
-        base = np.floor(edge).astype(np.intp)[..., None]
-        idx = base - np.arange(near, far)
-        grey = np.take_along_axis(profile, idx, axis=-1)
-        t = idx - edge[..., None]
-        t_mean, g_mean = t.mean(axis=-1), grey.mean(axis=-1)
-        b_slope = ((t - t_mean[..., None]) * (grey - g_mean[..., None])).sum(axis=-1) / (
-            (t - t_mean[..., None]) ** 2
-        ).sum(axis=-1)
-        b_edge = g_mean - b_slope * t_mean  # background extrapolated to the edge
-        contrast = 2 * (b_edge - _at(profile, edge))
-        sigma = contrast / (np.sqrt(2 * np.pi) * _at(falling, edge))
-        blur = np.sqrt(np.clip(sigma**2 - edge_sigma_px**2, 0, None))
-        walk = base - np.arange(near)  # outwards from the edge
-        deficit = b_edge[..., None] + b_slope[..., None] * (walk - edge[..., None])
-        deficit -= np.take_along_axis(profile, walk, axis=-1)
-        back = deficit <= tol[..., None]
-        first = np.argmax(back, axis=-1)
-        # The crossing of tol lies between the first sample back at the background and the
-        # one inside it (or the edge itself, whose deficit is C / 2).
-        inside = np.maximum(first - 1, 0)[..., None]
-        u_out = (base[..., 0] - first).astype(np.float64)
-        d_out = np.take_along_axis(deficit, first[..., None], axis=-1)[..., 0]
-        u_in = np.where(first > 0, u_out + 1, edge)
-        d_in = np.where(
-            first > 0, np.take_along_axis(deficit, inside, axis=-1)[..., 0], 0.5 * contrast
-        )
+            falling, edge = slope[..., ::-1], width - 1 - (position - sample)
+        ok = np.isfinite(edge) & (np.nan_to_num(edge) > reach) & (np.nan_to_num(edge) < width - 3)
+        at = np.where(ok, edge, reach + 1)[..., None] - LAYER_OFFSETS_PX
+        i = np.floor(at).astype(np.intp)
+        frac = at - i
+        lo, hi = (np.take_along_axis(falling, i + k, axis=-1) for k in (0, 1))
+        value = lo + frac * (hi - lo)
         with np.errstate(divide="ignore", invalid="ignore"):
-            crossing = u_out + (tol - d_out) / (d_in - d_out) * (u_in - u_out)
-            step = blur * ndtri(1 - tol / contrast)
-        distance = edge - np.where(back.any(axis=-1), crossing, np.nan)
-        valid = ok & (contrast > 2 * tol)
-        for name, value in (
-            ("skirt_px", distance - step),
-            ("return_px", distance),
-            ("blur_sigma_px", blur),
-            ("background_grey", b_edge),
-            ("background_slope", -b_slope),
-            ("contrast_grey", contrast),
-        ):
-            out[name][wall] = np.where(valid, value, np.nan)
-    return OuterSkirt(**out)
+            normalised = np.where(ok[..., None], value / value[..., [at_zero]], np.nan)
+        lobes.append(_nanmedian_lines(normalised))
+    lobe = np.stack(lobes).reshape(2 * n, -1)
+    usable = np.isfinite(lobe).all(axis=1)
+    fitted = _two_lobe_fit(np.where(usable[:, None], lobe, 0.0))
+    ratio, layer_w, sigma, sse_two, sse_one = (
+        np.where(usable, v, np.nan).reshape(2, n) for v in fitted
+    )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = 1 - sse_two / sse_one
+    found = (
+        (ratio >= min_contrast_ratio)
+        & (layer_w >= min_width_sigmas * sigma)
+        & (gain >= min_fit_gain)
+    )
+    return OuterLayer(ratio, layer_w, sigma, gain, found)
 
 
 def _errors(table: pd.DataFrame, outer_px: np.ndarray, inner_px: np.ndarray) -> dict:
@@ -452,12 +462,20 @@ ACCURACY_CASES = {
 
 
 def bench_accuracy(n_frames: int) -> pd.DataFrame:
+    """Table 2; its last column is the outer RMS error if a layer found by
+    :func:`outer_layer` (there is none on these frames) were counted in the outer diameter."""
     rows = {}
     for name, overrides in ACCURACY_CASES.items():
         config = CameraConfig(**overrides)
         # 10 s between frames: 60 frames sweep the drift's whole 600 s period.
         frames, outer_px, inner_px, _ = sequence(n_frames, config, seed=1, frame_interval_s=10.0)
-        rows[name] = _errors(track_frames(frames), outer_px, inner_px)
+        table = track_frames(frames)
+        rows[name] = _errors(table, outer_px, inner_px)
+        layer = outer_layer(frames, detect_edges(frames))
+        counted = table["outer_diameter"] + np.where(layer.found, layer.width_px, 0.0).sum(axis=0)
+        rows[name]["outer_rms_layer_counted_px"] = float(
+            np.sqrt(np.mean((counted - outer_px) ** 2))
+        )
     return pd.DataFrame(rows).T
 
 
@@ -534,15 +552,38 @@ BOXCARS_PX = (21, 15, 9, 5)
 """Boxcar widths at which VasoTracker's rule is rerun: its default first."""
 
 
-def bench_outer_boundary() -> tuple[pd.DataFrame, pd.DataFrame] | None:
+def layered_sequence(
+    n_frames: int, config: CameraConfig, seed: int = 0, width_px: float = 4.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sequence` with a faint outer layer (:func:`add_outer_layer`) on both walls.
+    Returns (frames, outer_px of the walls without the layer)."""
+    frames, outer_px, _, edges = sequence(n_frames, config, seed)
+    horizontal = config.vessel_axis == "horizontal"
+    layered = [
+        add_outer_layer(f, e, horizontal, width_px) for f, e in zip(frames, edges, strict=True)
+    ]
+    return np.stack(layered), outer_px
+
+
+def _roughness_px(series: np.ndarray) -> float:
+    """RMS departure of a trace from its centred 5-frame running median, px."""
+    trend = pd.Series(series).rolling(5, center=True, min_periods=1).median().to_numpy()
+    return float(np.sqrt(np.nanmean((series - trend) ** 2)))
+
+
+def bench_outer_boundary() -> tuple[pd.DataFrame, ...] | None:
     """Where the outer boundary of the real artery is: VasoTracker's rule rerun on the frames
-    at several boxcar widths (its default reproduces its own output), and the outer skirt of
-    the tracker's edges (:func:`outer_skirt_px`) on the real frames and on simulated ones."""
+    at several boxcar widths (its default reproduces its own output); the faint outer layer
+    (:func:`outer_layer`) on the real frames (index 0-39 before the constriction, 40-119
+    constricted, in softer focus) and on simulated ones without and with such a layer; the
+    outer diameter if the layer, where found, were counted in; and both outer diameters on
+    the first 40 real frames blurred further (focus drift)."""
     paths = artery_paths()
     if paths is None:
         return None
     frames = np.concatenate(list(read_chunks(paths[0])))
     theirs = pd.read_csv(paths[1])
+    vt = theirs["avg_outer_diam_px"].to_numpy()
     ours = track_frames(frames)["outer_diameter"].to_numpy()
     rule = {"ELPS": {"median_outer_px": np.median(ours), "first_10_outer_px": np.median(ours[:10])}}
     for width in BOXCARS_PX:
@@ -556,31 +597,69 @@ def bench_outer_boundary() -> tuple[pd.DataFrame, pd.DataFrame] | None:
             per_line = edges[..., 1] - edges[..., 0]
             vt_lines = theirs[[f"od_line{k}" for k in range(per_line.shape[1])]].to_numpy()
             row["lines equal to VT's output"] = float(np.mean(per_line == vt_lines))
-            row["max |mean - VT avg_outer|"] = float(
-                np.max(np.abs(mean - theirs["avg_outer_diam_px"]))
-            )
+            row["max |mean - VT avg_outer|"] = float(np.max(np.abs(mean - vt)))
         rule[f"VasoTracker's rule, {width}-px boxcars"] = row
 
+    config = CameraConfig()
     cases = {
         "real 0-39": frames[:40],
         "real 40-119": frames[40:],
+        "sim blur 1": sequence(30, config, 3)[0],
+        "sim blur 1, 4-px layer": layered_sequence(30, config, 3)[0],
+        "sim blur 2.5, noise 20": sequence(
+            30, CameraConfig(blur_sigma_px=2.5, noise_sigma=20.0), 3
+        )[0],
+        "sim blur 4": sequence(30, CameraConfig(blur_sigma_px=4.0), 3)[0],
     }
-    for blur in (1.0, 2.5):
-        cases[f"simulated, blur {blur} px"] = sequence(30, CameraConfig(blur_sigma_px=blur), 3)[0]
-    skirt = {}
+    layers = {}
     for name, stack in cases.items():
-        found = outer_skirt_px(stack, detect_edges(stack))
+        found = outer_layer(stack, detect_edges(stack))
         for wall, side in enumerate(("low", "high")):
-            value = found.skirt_px[wall]
-            skirt[f"{name}, {side} wall"] = {
-                "skirt_median_px": np.nanmedian(value),
-                "skirt_q25_px": np.nanpercentile(value, 25),
-                "skirt_q75_px": np.nanpercentile(value, 75),
-                "lines_over_2px_%": 100 * np.nanmean(value[np.isfinite(value)] > 2),
-                "return_median_px": np.nanmedian(found.return_px[wall]),
-                "blur_sigma_median_px": np.nanmedian(found.blur_sigma_px[wall]),
+            hit = found.found[wall]
+            layers[f"{name}, {side} wall"] = {
+                "found_%": 100 * hit.mean(),
+                "width_px (found)": np.median(found.width_px[wall][hit]) if hit.any() else np.nan,
+                "contrast_ratio (found)": (
+                    np.median(found.contrast_ratio[wall][hit]) if hit.any() else np.nan
+                ),
+                "blur_sigma_px": np.nanmedian(found.blur_sigma_px[wall]),
             }
-    return pd.DataFrame(rule).T, pd.DataFrame(skirt).T
+
+    layer = outer_layer(frames, detect_edges(frames))
+    tissue = ours + np.where(layer.found, layer.width_px, 0.0).sum(axis=0)
+    traces = {"ELPS (wall edge)": ours, "ELPS + layer where found": tissue, "VasoTracker 2": vt}
+    diameter = {
+        name: {
+            "median_outer_px": np.median(trace),
+            "/ VT median": np.median(trace) / np.median(vt),
+            "first_10_outer_px": np.median(trace[:10]),
+            "correlation with VT": np.corrcoef(trace, vt)[0, 1],
+            "roughness_px (5-frame median)": _roughness_px(trace),
+        }
+        for name, trace in traces.items()
+    }
+    flips = np.abs(np.diff(layer.found.astype(int), axis=1)).sum()
+    diameter["ELPS + layer where found"]["layer found/lost between frames"] = flips
+
+    focus = {}
+    for extra_px in (0.0, 1.0, 2.0, 3.0):
+        stack = np.stack([defocus(frame, extra_px) for frame in frames[:40]])
+        wall = track_frames(stack)["outer_diameter"].to_numpy()
+        found = outer_layer(stack, detect_edges(stack))
+        focus[f"index 0-39, extra defocus {extra_px:g} px"] = {
+            "ELPS_median_px": np.median(wall),
+            "layer_found_%": 100 * found.found.mean(),
+            "ELPS+layer_median_px": np.median(
+                wall + np.where(found.found, found.width_px, 0.0).sum(axis=0)
+            ),
+            "VT_rule_median_px": np.median(vasotracker_rule(stack)[2]),
+        }
+    return (
+        pd.DataFrame(rule).T,
+        pd.DataFrame(layers).T,
+        pd.DataFrame(diameter).T,
+        pd.DataFrame(focus).T,
+    )
 
 
 def bench_vasotracker_simulated(n_frames: int) -> pd.DataFrame:
@@ -621,10 +700,12 @@ def main() -> None:
     if real is None:
         print("4. Real artery video: data not found (set ELPS_SHARED_DATA)\n")
     else:
-        rule, skirt = bench_outer_boundary()
+        rule, layers, tissue, focus = bench_outer_boundary()
         print("4. Real artery video vs VasoTracker 2, pixels\n", real, "\n", sep="")
         print("4b. VasoTracker's edge rule rerun on the real frames\n", rule, "\n", sep="")
-        print("4c. Outer skirt beyond a blurred step of the edge's width\n", skirt, "\n", sep="")
+        print("4c. Faint layer outside the outer edges (outer_layer)\n", layers, "\n", sep="")
+        print("4d. Real outer diameter with the layer counted in\n", tissue, "\n", sep="")
+        print("4e. The same under extra defocus, pixels\n", focus, "\n", sep="")
     print("5. VasoTracker's rule on simulated frames, pixels\n", bench_vasotracker_simulated(30))
 
 

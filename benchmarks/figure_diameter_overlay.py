@@ -11,11 +11,11 @@ diameter over the real video, ELPS against VasoTracker 2's own output.
 
 Profile figure: (a)-(h) the grey profiles VasoTracker 2 measures (its scan lines, 20 rows
 each) across the left and right walls, with ELPS's outer edge, VasoTracker's (21-px boxcars,
-its default) and its rule with 5-px boxcars; the blurred step that ELPS's edge and its
-measured width describe, and where the profile is back at the background
-(:func:`bench_diameter.outer_skirt_px`); (i) how much wider than ELPS VasoTracker's rule reads
-on the real video, and how much wider than the truth on simulated frames, against its boxcar
-width; (j) the outer skirt of every ELPS edge on the real video and on simulated frames.
+its default), its rule with 5-px boxcars, and the edge of the faint outer layer where
+:func:`bench_diameter.outer_layer` finds one in that frame; (i) how much wider than ELPS
+VasoTracker's rule reads on the real video, and how much wider than the truth on simulated
+frames, against its boxcar width; (j) the real outer diameter with that layer counted in
+wherever it is found, against ELPS's and VasoTracker's.
 
 Run: python benchmarks/figure_diameter_overlay.py [--out docs/img/diameter_overlay_artery.png]
 [--profiles-out docs/img/diameter_profiles_artery.png]
@@ -36,11 +36,10 @@ from bench_diameter import (  # noqa: E402
     VASOTRACKER_SMOOTH_PX,
     artery_paths,
     hard_frames,
-    outer_skirt_px,
+    outer_layer,
     sequence,
     vasotracker_rule,
 )
-from scipy.special import ndtr  # noqa: E402
 
 from elps.acquisition.config import CameraConfig  # noqa: E402
 from elps.processing.diameter import (  # noqa: E402
@@ -156,15 +155,16 @@ def overlay_figure(frames: np.ndarray, theirs: pd.DataFrame, out: Path) -> None:
     print(f"wrote {out}")
 
 
-def profiles_figure(frames: np.ndarray, out: Path) -> None:
+def profiles_figure(frames: np.ndarray, theirs: pd.DataFrame, out: Path) -> None:
     # (frame index, VasoTracker scan line): three lines before the constriction (line 4 runs
     # through cells stuck to the right wall), one at its trough (index 57).
     cases = [(0, 2), (0, 7), (0, 4), (57, 6)]
     picked = sorted({k for k, _ in cases})
     lines = vasotracker_lines(frames[picked])
-    skirt = outer_skirt_px(frames[picked], lines)
     rows, vt_default, _ = vasotracker_rule(frames[picked])
     vt_narrow = vasotracker_rule(frames[picked], smooth_px=NARROW_BOXCAR_PX)[1]
+    edges = detect_edges(frames)
+    layer = outer_layer(frames, edges)
 
     fig = plt.figure(figsize=(15, 10.5))
     grid = fig.add_gridspec(3, 4, height_ratios=(1, 1, 1.1))
@@ -178,15 +178,7 @@ def profiles_figure(frames: np.ndarray, out: Path) -> None:
             ax = fig.add_subplot(grid[n // 2, 2 * (n % 2) + wall])
             edge = position[f, line]
             outward = -1.0 if wall == 0 else 1.0
-            background = skirt.background_grey[wall, f, line]
-            slope = skirt.background_slope[wall, f, line]
-            contrast = skirt.contrast_grey[wall, f, line]
-            blur = skirt.blur_sigma_px[wall, f, line]
-            dist = outward * (x - edge)  # distance outside the edge, px
-            model = dist > -3
-            step = background + slope * dist - contrast * ndtr(-dist / max(blur, 1e-3))
             ax.plot(x, profile, "k.-", ms=3, lw=0.8, label="profile (20 rows)")
-            ax.plot(x[model], step[model], color="0.5", ls="--", lw=1.2, label="blurred step")
             ax.axvline(edge, color="red", lw=1.5, label="ELPS outer edge")
             ax.axvline(vt_default[f, line, wall], color="green", lw=1.5, label="VasoTracker 2")
             ax.axvline(
@@ -196,26 +188,31 @@ def profiles_figure(frames: np.ndarray, out: Path) -> None:
                 lw=1.5,
                 label=f"its rule, {NARROW_BOXCAR_PX}-px boxcars",
             )
-            back = edge + outward * skirt.return_px[wall, f, line]
-            ax.plot([back], [background], "v", color="orange", ms=7, label="back at background")
+            width = layer.width_px[wall, k]
+            if layer.found[wall, k]:
+                ax.axvline(
+                    edge + outward * width, color="orange", ls="--", lw=1.5, label="layer's edge"
+                )
+                note = f"layer {width:.1f} px ({layer.contrast_ratio[wall, k]:.2f})"
+            else:
+                note = "no layer found"
             lo, hi = sorted((edge + outward * 22, edge - outward * 10))
             ax.set_xlim(lo, hi)
             ax.set_ylim(min(profile[int(lo) : int(hi)].min(), 40) - 5, profile.max() + 8)
             ax.grid(alpha=0.3)
             ax.set_xlabel("x, px")
             ax.set_title(
-                f"({next(letters)}) index {k}, row {row}, {('left', 'right')[wall]} wall: "
-                f"skirt {skirt.skirt_px[wall, f, line]:+.1f} px",
-                fontsize=9,
+                f"({next(letters)}) index {k}, row {row}, {('left', 'right')[wall]}: {note}",
+                fontsize=8.5,
             )
             if n == 0 and wall == 0:
                 ax.set_ylabel("grey level")
                 ax.legend(fontsize=7, loc="lower left")
 
     widths = np.arange(3, 24, 2)
-    ours_median = np.median(track_frames(frames)["outer_diameter"])
+    ours = track_frames(frames)["outer_diameter"].to_numpy()
     sim, sim_outer, *_ = sequence(30, CameraConfig(vessel_axis="vertical"), seed=2)
-    real = [np.median(vasotracker_rule(frames, smooth_px=w)[2]) - ours_median for w in widths]
+    real = [np.median(vasotracker_rule(frames, smooth_px=w)[2]) - np.median(ours) for w in widths]
     synthetic = [np.mean(vasotracker_rule(sim, smooth_px=w)[2] - sim_outer) for w in widths]
     ax = fig.add_subplot(grid[2, :2])
     ax.plot(widths, real, "o-", color="C3", label="real artery: rule minus ELPS (medians)")
@@ -229,27 +226,14 @@ def profiles_figure(frames: np.ndarray, out: Path) -> None:
     ax.grid(alpha=0.3)
 
     ax = fig.add_subplot(grid[2, 2:])
-    bins = np.arange(-3, 8.01, 0.25)
-    real_skirt = outer_skirt_px(frames, detect_edges(frames)).skirt_px
-    sim_skirt = outer_skirt_px(sim, detect_edges(sim)).skirt_px
-    for values, colour, name in (
-        (real_skirt[0], "C3", "real, left wall"),
-        (real_skirt[1], "C1", "real, right wall"),
-        (sim_skirt, "C0", "simulated (sharp walls)"),
-    ):
-        values = values[np.isfinite(values)]
-        ax.hist(
-            np.clip(values, bins[0], bins[-1]),
-            bins,
-            density=True,
-            histtype="step",
-            color=colour,
-            lw=1.5,
-            label=f"{name}: median {np.median(values):+.2f} px",
-        )
-    ax.set_xlabel("skirt beyond the blurred step, px (per line and frame)")
-    ax.set_ylabel("density")
-    ax.set_title("(j) faint material outside ELPS's outer edges", fontsize=9)
+    index = np.arange(len(ours))
+    with_layer = ours + np.where(layer.found, layer.width_px, 0.0).sum(axis=0)
+    ax.plot(index, theirs["avg_outer_diam_px"], color="green", ls="--", label="VasoTracker 2")
+    ax.plot(index, with_layer, color="orange", lw=1, label="ELPS + outer layer where found")
+    ax.plot(index, ours, color="C3", label="ELPS outer (wall edge)")
+    ax.set_xlabel("frame index (every 5th original frame)")
+    ax.set_ylabel("outer diameter, px")
+    ax.set_title("(j) the outer layer counted in, frame by frame", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -272,7 +256,7 @@ def main() -> None:
         raise SystemExit("real artery data not found (set ELPS_SHARED_DATA)")
     frames = np.concatenate(list(read_chunks(paths[0])))
     overlay_figure(frames, pd.read_csv(paths[1]), args.out)
-    profiles_figure(frames, args.profiles_out)
+    profiles_figure(frames, pd.read_csv(paths[1]), args.profiles_out)
 
 
 if __name__ == "__main__":

@@ -17,8 +17,10 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
    side) derivative extremum that reaches ``edge_fraction`` of the window's strongest,
    refined to sub-pixel position by the vertex of the parabola through the three samples
    around it. For a blurred step this is where the profile crosses half-way from background
-   to wall: the edge itself, at any blur. Lines whose two outer edges differ in contrast by
-   more than ``min_edge_balance`` allows are dropped (a wall out of view).
+   to wall: the edge itself, at any blur. This is the wall's own boundary; a much fainter
+   layer outside it (adventitia) is not counted in: it is resolved only in sharp focus
+   (docs/diameter.md, "Where is the outer boundary?"). Lines whose two outer edges differ in
+   contrast by more than ``min_edge_balance`` allows are dropped (a wall out of view).
 4. Inner edges. Walking out from each line's centre, the first sample darker than the
    lumen (median grey of the central quarter on that side) by ``inner_level_fraction`` of the
    lumen-to-wall contrast; then the nearest rising-gradient peak within ``inner_refine_px``,

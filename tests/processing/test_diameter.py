@@ -275,12 +275,9 @@ def test_real_artery_against_vasotracker(artery):
     ours, theirs = artery
     outer = ours["outer_diameter"].to_numpy()
     vt_outer = theirs["avg_outer_diam_px"].to_numpy()
-    # Same course: the two traces move together frame by frame.
+    # Same course: the two traces move together frame by frame. (VasoTracker reads 4.8 %
+    # wider: its smoothing, see test_vasotracker_gap_is_its_smoothing.)
     assert np.corrcoef(outer, vt_outer)[0, 1] > 0.99
-    # VasoTracker's 3 x 21 px boxcar smoothing moves its outer edges ~5 px outwards on this
-    # vessel's thin dark outer lamina (docs/diameter.md); ours sit on the visible boundary.
-    ratio = np.median(outer) / np.median(vt_outer)
-    assert 0.93 < ratio < 1.0
     # The constriction: timing (original frame ~275, index ~55) and relative depth.
     low = int(np.argmin(outer))
     assert 50 <= low <= 62
@@ -292,6 +289,59 @@ def test_real_artery_against_vasotracker(artery):
     assert np.all(np.isfinite(inner[low - 3 : low + 4]))
     assert ours["inner_confidence"].iloc[low - 3 : low + 4].min() > 0.7
     assert abs(inner[low] - theirs["avg_inner_diam_px"].iloc[low]) < 8
+
+
+@pytest.fixture(scope="module")
+def artery_frames():
+    return np.concatenate(list(read_chunks(ARTERY / "artery_every5th.tif"))), pd.read_csv(
+        ARTERY / "vasotracker2_output_every5th.csv"
+    )
+
+
+def test_vasotracker_rule_reads_wide_on_simulated_walls():
+    # VasoTracker 2's edge rule with its default 21-px boxcars, on walls of known diameter.
+    frames, outer_px, *_ = bench.sequence(12, CameraConfig(vessel_axis="vertical"), seed=2)
+    assert np.mean(bench.vasotracker_rule(frames)[2] - outer_px) > 8.0
+    assert abs(np.mean(bench.vasotracker_rule(frames, smooth_px=5)[2] - outer_px)) < 0.5
+
+
+@needs_artery
+def test_vasotracker_gap_is_its_smoothing(artery_frames):
+    frames, theirs = artery_frames
+    _, edges, mean = bench.vasotracker_rule(frames)
+    # The rewritten rule is VasoTracker's: it gives its per-line and mean outer diameters.
+    per_line = edges[..., 1] - edges[..., 0]
+    assert np.mean(per_line == theirs[[f"od_line{k}" for k in range(10)]].to_numpy()) > 0.99
+    np.testing.assert_allclose(mean, theirs["avg_outer_diam_px"], atol=0.06)
+    # With a boxcar narrow enough to be unbiased on simulated walls it agrees with ELPS.
+    ours = np.median(track_frames(frames)["outer_diameter"])
+    assert abs(ours / np.median(bench.vasotracker_rule(frames, smooth_px=5)[2]) - 1) < 0.01
+
+
+def test_faint_outer_layer_is_measured_but_not_taken_for_the_wall():
+    config = CameraConfig()
+    plain, outer_px, *_ = bench.sequence(12, config, seed=4)
+    layered, _ = bench.layered_sequence(12, config, seed=4, width_px=4.0)
+    assert not bench.outer_layer(plain, detect_edges(plain)).found.any()
+    layer = bench.outer_layer(layered, detect_edges(layered))
+    assert layer.found.all()
+    assert np.max(np.abs(layer.width_px - 4.0)) < 0.75
+    # The tracker's outer edge stays on the wall itself (docs/diameter.md: outer boundary).
+    assert _rms(track_frames(layered)["outer_diameter"] - outer_px) < 0.5
+
+
+@needs_artery
+def test_real_artery_outer_layer_is_lost_to_a_little_defocus_the_wall_edge_is_not(
+    artery_frames,
+):
+    frames = artery_frames[0][:40]
+    layer = bench.outer_layer(frames, detect_edges(frames))
+    assert layer.found.mean() > 0.5
+    assert 3.0 < np.median(layer.width_px[layer.found]) < 6.0
+    blurred = np.stack([bench.defocus(frame, 2.0) for frame in frames])
+    assert bench.outer_layer(blurred, detect_edges(blurred)).found.mean() < 0.2
+    sharp_px, blurred_px = (np.median(track_frames(f)["outer_diameter"]) for f in (frames, blurred))
+    assert abs(blurred_px - sharp_px) < 1.5
 
 
 # --- video input ---------------------------------------------------------------------------
