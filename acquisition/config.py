@@ -9,7 +9,7 @@ The stage/waveform schema that uses these sections lives in ``elps.acquisition.p
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 
@@ -74,9 +74,18 @@ class VesselConfig(_Section):
 
 
 class CameraConfig(_Section):
-    """Simulated bright-field camera and the stored video."""
+    """The camera (simulated, or a live source on the hardware backends) and the stored video.
+
+    ``source`` says what films: 'sim' (the simulated camera; only the sim backend has one, so
+    a hardware run with 'sim' has no video), a camera's device index (0, 1, ...) or device
+    path (/dev/video0), a stream URL (rtsp://...) or a video file replayed as a camera
+    (relative to the protocol file); see ``elps.acquisition.capture``. A live source is asked
+    for ``fps``, ``width_px`` and ``height_px`` and stores what it delivers; ``um_per_px``,
+    ``codec`` and ``segment_s`` apply to every source, the other fields to the simulated one.
+    """
 
     enabled: bool = True
+    source: Annotated[int, Field(strict=True, ge=0)] | str = "sim"
     fps: PositiveFloat = 30.0
     width_px: PositiveInt = 640
     height_px: PositiveInt = 480

@@ -13,6 +13,10 @@ Timing: ``realtime=True`` ticks on a timer at the loop rate, as the firmware doe
 pair; the link device's command for the previous sample, or after ``lockstep_timeout_s``), so
 tests run faster than real time. Either way the simulated rig does not move while the
 firmware waits before its first tick (the board's 3 s start delay is wall-clock only).
+A real-time link emulator that falls behind its timer (the machine is busy: it is a process,
+not a timer interrupt) does what docs/link_protocol.md asks of a tick handler that overran:
+when a sample goes out more than half a tick late, the next tick comes one period after it
+(not at once, which would leave the host no time to answer) and carries OVERRUN.
 
 Faults (``Fault.parse('kind@tick[:arg]')``), injected at device tick ``tick``:
 
@@ -63,7 +67,9 @@ from elps.acquisition.link import (
     STATUS_BAD_FRAME,
     STATUS_CMD_MISSED,
     STATUS_INTERLOCK,
+    STATUS_OVERRUN,
     STATUS_WATCHDOG,
+    WATCHDOG_TICKS,
     Boot,
     Command,
     FrameError,
@@ -80,6 +86,7 @@ from elps.acquisition.link import (
 from elps.acquisition.loop import check_interlocks
 from elps.acquisition.protocol import Protocol
 from elps.acquisition.rig import HSC_COUNTS, RigReading, hsc_pressure
+from elps.acquisition.scheduling import realtime_scheduling, restore_scheduling
 from elps.acquisition.sim import SimBackend
 from elps.acquisition.uno32 import DONE
 from elps.acquisition.valve import ValveLogic
@@ -90,7 +97,6 @@ log = logging.getLogger(__name__)
 FAULT_KINDS = ("disconnect", "garbage", "corrupt", "truncate", "stall", "reset", "interlock")
 _DEFAULT_ARG = {"garbage": 16, "stall": 1.0}
 _TIOCPKT_FLUSHREAD = 0x01
-WATCHDOG_TICKS = 2
 FIRMWARE_ID = b"elps-emu"
 BOOT_LINES = (
     "ELPS Uno32 emulator (elps-emulate): chipKIT Uno32 firmware, 921600 8N1",
@@ -205,6 +211,8 @@ class Emulator:
     realtime : tick on a timer at the loop rate instead of in lockstep with the host.
     lockstep_timeout_s : in lockstep, how long a tick waits for its input at most.
     log_path : also write the device log here, one JSON object a line.
+    realtime_priority : serve under SCHED_FIFO at this priority, closer to a firmware's
+        timer interrupt (``elps.acquisition.scheduling``); None keeps the normal class.
     """
 
     kind = "device"
@@ -218,12 +226,14 @@ class Emulator:
         realtime: bool = False,
         lockstep_timeout_s: float = 0.5,
         log_path: str | Path | None = None,
+        realtime_priority: int | None = None,
     ) -> None:
         self.protocol = protocol
         self.seed = protocol.seed if seed is None else seed
         self.tick_s = 1.0 / protocol.loop_rate_hz
         self.realtime = realtime
         self.lockstep_timeout_s = lockstep_timeout_s
+        self.realtime_priority = realtime_priority
         self.faults = list(faults)
         self.log: list[dict[str, Any]] = []
         self._log_file = open(log_path, "a", buffering=1) if log_path else None  # noqa: SIM115
@@ -262,11 +272,16 @@ class Emulator:
         (``gc.freeze``): its full passes over them stalled the tick by up to 0.2 s.
         """
         gc.freeze()
+        scheduling = None
+        if self.realtime_priority is not None:
+            scheduling = realtime_scheduling(self.realtime_priority)
         try:
             self._serve()
         except _Gone:
             pass
         finally:
+            if scheduling is not None:
+                restore_scheduling(scheduling)
             self.pty.close()
             if self._log_file is not None:
                 self._log_file.close()
@@ -350,18 +365,30 @@ class Emulator:
 
 
 class LinkEmulator(Emulator):
-    """The thin link firmware (docs/link_protocol.md) on a pseudo-terminal."""
+    """The thin link firmware (docs/link_protocol.md) on a pseudo-terminal.
+
+    ``watchdog_ticks`` (the protocol's 2 by default; reported in HELLO_ACK) can be raised for
+    timing studies, so that a run on a busy machine goes on through missed deadlines and
+    counts them instead of ending at the first two in a row (``benchmarks/bench_link.py``).
+    """
 
     kind = "link"
 
-    def __init__(self, protocol: Protocol, **kwargs: Any) -> None:
+    def __init__(
+        self, protocol: Protocol, *, watchdog_ticks: int = WATCHDOG_TICKS, **kwargs: Any
+    ) -> None:
+        if not 1 <= watchdog_ticks <= 255:
+            raise InputError(f"watchdog_ticks: expected 1..255 (a u8), got {watchdog_ticks}")
         super().__init__(protocol, **kwargs)
+        self.watchdog_ticks = watchdog_ticks
         self._reader = FrameReader()
         self._running = False
         self._seq = 0
         self._cmd: Command | None = None
+        self._armed = False
         self._misses = 0
         self._latched = 0
+        self._overrun = 0
         self._bad_frame = False
         self._t_start = 0.0
 
@@ -414,14 +441,14 @@ class LinkEmulator(Emulator):
                     round(rig.sensor_range_psi * 1000),
                     rig.dac_bits,
                     round(rig.dac_range_V * 1000),
-                    WATCHDOG_TICKS,
+                    self.watchdog_ticks,
                     FIRMWARE_ID,
                 ).frame()
             )
         elif isinstance(msg, Start):
             self._zero_counters()
             self._running, self._seq, self._cmd, self._misses = True, 0, None, 0
-            self._latched, self._bad_frame = 0, False
+            self._armed, self._latched, self._overrun, self._bad_frame = False, 0, 0, False
             self._t_start = time.monotonic()
             self.record(0, "start", "START: counters zeroed, ticking")
         elif isinstance(msg, Stop):
@@ -432,6 +459,7 @@ class LinkEmulator(Emulator):
         elif isinstance(msg, Command):
             if self._running:
                 self._cmd = msg
+                self._armed = True
         else:
             self._bad_frame = True
             self.record(self._seq, "bad_frame", f"unexpected {type(msg).__name__}")
@@ -452,7 +480,8 @@ class LinkEmulator(Emulator):
             self._fault_before_tick(fault, k)
             if not self._running:
                 return
-        status = self._latched
+        status = self._latched | self._overrun
+        self._overrun = 0
         if k > 0:
             status |= self._take_command(k)
         if self._bad_frame:
@@ -477,17 +506,33 @@ class LinkEmulator(Emulator):
         if fault is not None and fault.kind == "truncate":
             data += b"\x00"
         self.pty.write(data)
+        if self.realtime:
+            self._keep_time(k)
         self._advance()
         self._seq = k + 1
 
+    def _keep_time(self, k: int) -> None:
+        """After sample ``k`` went out: if it was more than half a tick late, restart the
+        timer one period from now and flag OVERRUN in the next sample."""
+        due_s, sent_s = self._t_start + k * self.tick_s, time.monotonic()
+        next_due_s, overrun = next_tick_due_s(due_s, sent_s, self.tick_s)
+        if overrun:
+            self._t_start = next_due_s - (k + 1) * self.tick_s
+            self._overrun = STATUS_OVERRUN
+            self.record(k, "overrun", f"sample {k} went out {(sent_s - due_s) * 1e3:.1f} ms late")
+
     def _take_command(self, k: int) -> int:
-        """Apply the newest command for tick ``k``; the status bits it leaves."""
+        """Apply the newest command for tick ``k``; the status bits it leaves. Before the
+        first command since START the watchdog is not armed: 0 V stay applied, nothing is
+        missed."""
         status = 0
         cmd, self._cmd = self._cmd, None
         if cmd is None:
+            if not self._armed:
+                return 0
             self._misses += 1
             status |= STATUS_CMD_MISSED
-            if self._misses >= WATCHDOG_TICKS and not self._latched & STATUS_WATCHDOG:
+            if self._misses >= self.watchdog_ticks and not self._latched & STATUS_WATCHDOG:
                 self._latched |= STATUS_WATCHDOG
                 self._safe(k, f"watchdog: no command for {self._misses} ticks")
             return status | (self._latched & STATUS_WATCHDOG)
@@ -510,7 +555,7 @@ class LinkEmulator(Emulator):
         elif fault.kind == "disconnect":
             self.pty.close()
             self.record(k, "disconnect", "cable pulled; ticking on without a host")
-            for j in range(k, k + WATCHDOG_TICKS + 1):
+            for j in range(k, k + self.watchdog_ticks + 1):
                 self._take_command(j)
                 time.sleep(self.tick_s)
                 self._advance()
@@ -720,6 +765,19 @@ class Uno32Emulator(Emulator):
             self._advance()
         self._safe(n_samples - 1, "Done")
         self._print(DONE)
+
+
+def next_tick_due_s(due_s: float, sent_s: float, tick_s: float) -> tuple[float, bool]:
+    """The device's tick timing rule (docs/link_protocol.md, Device rules).
+
+    ``due_s``: when tick k was due; ``sent_s``: when its SAMPLE went out; ``tick_s``: the
+    period (all s, one clock). Returns when tick k+1 is due and whether tick k overran: a
+    sample more than half a period late moves the next tick to one period after it, so the
+    host always has at least half a period to answer.
+    """
+    if sent_s - due_s > tick_s / 2:
+        return sent_s + tick_s, True
+    return due_s + tick_s, False
 
 
 def board_gains(protocol: Protocol) -> FirmwareGains:

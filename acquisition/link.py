@@ -19,9 +19,10 @@ from __future__ import annotations
 import binascii
 import gc
 import logging
+import select
 import struct
 import time
-from dataclasses import astuple, dataclass
+from dataclasses import dataclass, fields
 from typing import ClassVar
 
 import numpy as np
@@ -32,6 +33,7 @@ from elps.acquisition.backend import Backend
 from elps.acquisition.config import RigConfig
 from elps.acquisition.loop import Interlock
 from elps.acquisition.rig import RigReading, hsc_pressure
+from elps.acquisition.scheduling import realtime_scheduling, restore_scheduling
 from elps.errors import RigFault
 from elps.units import M_PER_MM, M_PER_UM
 
@@ -40,6 +42,9 @@ log = logging.getLogger(__name__)
 PROTOCOL_VERSION = (1, 0)
 BAUD = 921600
 MAX_PAYLOAD_BYTES = 64
+READ_CHUNK_BYTES = 4096
+WATCHDOG_TICKS = 2
+"""Ticks without a command after which a version 1.0 device sets 0 V by itself."""
 DELIMITER = b"\x00"
 
 STATUS_WATCHDOG = 0x01
@@ -119,7 +124,8 @@ class Message:
 
     def to_payload(self) -> bytes:
         """Type byte and fields."""
-        return bytes([self.TYPE]) + struct.pack(self.FORMAT, *astuple(self))
+        values = [getattr(self, f.name) for f in fields(self)]
+        return bytes([self.TYPE]) + struct.pack(self.FORMAT, *values)
 
     def frame(self) -> bytes:
         """The encoded frame, delimiter included."""
@@ -264,6 +270,9 @@ class LinkBackend(Backend):
     baud : serial baud rate.
     timeout_s : longest wait for the next sample during a run before it is a fault.
     handshake_timeout_s : longest wait for HELLO_ACK and for the first sample.
+    realtime_priority : run the thread that opens the backend (the control loop's) under
+        SCHED_FIFO at this priority from ``open`` to ``close`` (``elps.acquisition.scheduling``);
+        None keeps the normal class.
     """
 
     name = "link"
@@ -278,6 +287,7 @@ class LinkBackend(Backend):
         baud: int = BAUD,
         timeout_s: float = 0.2,
         handshake_timeout_s: float = 2.0,
+        realtime_priority: int | None = None,
     ) -> None:
         self.port = port
         self.rig = rig
@@ -285,6 +295,8 @@ class LinkBackend(Backend):
         self.baud = baud
         self.timeout_s = timeout_s
         self.handshake_timeout_s = handshake_timeout_s
+        self.realtime_priority = realtime_priority
+        self._scheduling: tuple[int, int] | None = None
         self.device: HelloAck | None = None
         self.missed_deadlines = 0
         self._serial: serial.Serial | None = None
@@ -324,9 +336,9 @@ class LinkBackend(Backend):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            try:
-                self._serial.timeout = remaining
-                data = self._serial.read(max(1, self._serial.in_waiting))
+            try:  # the port is non-blocking: wait here, then take what has come
+                ready, _, _ = select.select([self._serial.fileno()], [], [], remaining)
+                data = self._serial.read(READ_CHUNK_BYTES) if ready else b""
             except (serial.SerialException, OSError) as exc:
                 raise RigFault(f"link lost after sample {self._seq}: {exc}") from None
             self._frames += self._reader.feed(data)
@@ -340,9 +352,11 @@ class LinkBackend(Backend):
         than the sample timeout.
         """
         gc.freeze()
+        if self.realtime_priority is not None:
+            self._scheduling = realtime_scheduling(self.realtime_priority)
         self._t0 = time.monotonic()
         try:
-            self._serial = serial.Serial(self.port, self.baud, timeout=self.timeout_s)
+            self._serial = serial.Serial(self.port, self.baud, timeout=0)
         except (serial.SerialException, OSError) as exc:
             raise RigFault(f"cannot open {self.port}: {exc}") from None
         self._serial.reset_input_buffer()
@@ -361,6 +375,13 @@ class LinkBackend(Backend):
                 "(is a link firmware or elps-emulate link on this port?)"
             )
         self._check_device(ack)
+        if ack.watchdog_ticks > WATCHDOG_TICKS:
+            log.warning(
+                "the device's watchdog stops the rig after %d ticks without a command, the "
+                "protocol's after %d",
+                ack.watchdog_ticks,
+                WATCHDOG_TICKS,
+            )
         self.device = ack
         firmware = ack.firmware.rstrip(b"\0").decode(errors="replace")
         self._event(
@@ -423,7 +444,7 @@ class LinkBackend(Backend):
         if status & STATUS_INTERLOCK:
             self._device_interlock = f"device interlock at sample {msg.seq}"
         if status & (STATUS_CMD_MISSED | STATUS_OVERRUN) and msg.seq > 0:
-            self.missed_deadlines += 1
+            self.missed_deadlines += bool(status & STATUS_CMD_MISSED)
             self._event("deadline", f"sample {msg.seq}: {status_text(status)}", status=status)
         if msg.t_us < self._last_t_us:
             self._wraps += 1
@@ -455,6 +476,10 @@ class LinkBackend(Backend):
         """Host time (s since ``open``) at which the last sample arrived."""
         return self._t_host
 
+    def host_clock_s(self) -> float:
+        """Host time now, on the clock of ``host_time_s`` (for the camera's frames)."""
+        return time.monotonic() - self._t0
+
     def safe_state(self) -> None:
         """Send STOP (0 V, valve released at once); the device's watchdog does the same by
         itself if STOP never arrives. Never raises."""
@@ -468,7 +493,10 @@ class LinkBackend(Backend):
             log.warning("STOP not sent (%s); the device watchdog stops the rig", exc)
 
     def close(self) -> None:
-        """Wait briefly for STOPPED, then close the port."""
+        """Wait briefly for STOPPED, then close the port; back to the normal scheduling."""
+        if self._scheduling is not None:
+            restore_scheduling(self._scheduling)
+            self._scheduling = None
         if self._serial is None:
             return
         try:

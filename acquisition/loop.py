@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from elps.acquisition.backend import Backend
+from elps.acquisition.capture import FRAME_COLUMNS, CaptureThread, FrameRecorder, SimulatedSource
 from elps.acquisition.config import SafetyConfig
 from elps.acquisition.control import MovingAverage, MPCController
 from elps.acquisition.protocol import References
@@ -51,13 +52,6 @@ CONTROL_COLUMNS = (
     Column("p2", "cmH2O", "pressure sensor 2, unfiltered"),
     Column("valve", "1", "1 while the valve is toggled (syringes swapped)"),
     Column("flags", "1", "bits: 1 u1 saturated, 2 u2 saturated, 4 valve toggled, 8 interlock"),
-)
-
-FRAME_COLUMNS = (
-    Column("frame_index", "1", "camera frame counter (gaps are dropped frames)"),
-    Column("t_camera_s", "s", "camera clock at exposure"),
-    Column("t_host_s", "s", "host time the frame arrived, since the run's start"),
-    Column("video_index", "1", "position of the frame in the stored video"),
 )
 
 
@@ -107,6 +101,7 @@ def run_protocol(
     realtime: bool = False,
     progress: bool = True,
     command_delay_ticks: int = 0,
+    capture: CaptureThread | None = None,
 ) -> RunOutcome:
     """Run the references tick by tick on ``backend`` and record everything in ``writer``.
 
@@ -119,12 +114,14 @@ def run_protocol(
     safety : interlock limits.
     moving_average_samples : length of the p1/p2 moving average (1 disables it).
     valve_toggle_mm : the valve rule's threshold.
-    video : where camera frames go (None: no video).
+    video : where the simulated camera's frames go (None: no video).
     realtime : pace ticks to the wall clock instead of running as fast as possible.
     progress : show a progress bar (stage, simulated time, real-time factor).
     command_delay_ticks : ticks before the backend applies a command (1 on the link backends);
         the controller then gets the references from step k+1+delay on and must account for
         the delay itself (``elps.acquisition.delay.DelayCompensatedMPC``).
+    capture : a live camera recorded in its own thread (hardware backends), started once
+        the backend is open and stopped when the run ends; it never holds up a tick.
 
     A ``RigFault`` from the backend (lost link, device error) ends the run as an interlock
     does: safe state first, then the fault is recorded and the run is ``aborted``.
@@ -141,16 +138,18 @@ def run_protocol(
     first_ref = 1 + command_delay_ticks
     ma = MovingAverage(moving_average_samples, 2)
     valve = ValveLogic(valve_toggle_mm)
-    frames_table: TableWriter | None = None
+    recorder: FrameRecorder | None = None
     frame_truth: TableWriter | None = None
     if video is not None:
         frames_table = writer.add_table("camera/frames", FRAME_COLUMNS, "camera frame times")
+        recorder = FrameRecorder(video, frames_table, wait=not realtime)
+        sim_frames = SimulatedSource(backend, video.fps, video.width, video.height)
         if backend.frame_truth_columns:
             frame_truth = writer.add_table(
                 "camera/truth", backend.frame_truth_columns, "true diameters per exposure"
             )
     status, reason = "completed", None
-    k, n_frames, n_video = 0, 0, 0
+    k = 0
     wall0 = time.monotonic()
     bar = tqdm(
         total=round(n_ticks / rate_hz, 1),
@@ -164,6 +163,9 @@ def run_protocol(
         reading = backend.open()
         for t_event, kind, message, fields in backend.take_events():
             writer.events.write(t_event, 0, kind, message, **fields)
+        if capture is not None:
+            recorder = capture.recorder
+            capture.start()
         ma.fill([reading.p1_cmH2O, reading.p2_cmH2O])
         p = ma([reading.p1_cmH2O, reading.p2_cmH2O])
         controller.initialize(np.array([p[0] - p[1], 0.5 * (p[0] + p[1])]))
@@ -234,16 +236,11 @@ def run_protocol(
             for t_event, kind, message, fields in backend.take_events():
                 writer.events.write(t_event, k, kind, message, **fields)
             if video is not None:
-                for frame, t_host in backend.take_frames():
-                    if video.write(frame.image, wait=not realtime) is not None:
-                        frames_table.append(
-                            (frame.frame_index, frame.camera_time_s, t_host, n_video)
-                        )
-                        n_video += 1
+                while (item := sim_frames.read()) is not None:
+                    recorder.record(*item)
                 if frame_truth is not None:
                     for row in backend.take_frame_truth():
                         frame_truth.append(row)
-                        n_frames += 1
             if realtime:
                 lag = wall0 + (k + 1) / rate_hz - time.monotonic()
                 if lag > 0:
@@ -280,20 +277,22 @@ def run_protocol(
         backend.close()
         for t_event, kind, message, fields in backend.take_events():
             writer.events.write(t_event, k, kind, message, **fields)
+        if capture is not None:
+            capture.stop()
+            for t_event, message, fields in capture.events:
+                writer.events.write(t_event, k, "camera", message, **fields)
         writer.events.write(
             backend.host_time_s(), k, "safe_state", "0 V on both drives, valve released"
         )
         bar.close()
-        dropped = 0
         if video is not None:
-            video.close()
-            dropped = video.dropped_frames
+            recorder.close()
         outcome = RunOutcome(
             status,
             reason,
             k,
-            n_video,
-            max(0, n_frames - n_video) + dropped,
+            recorder.stored if recorder is not None else 0,
+            recorder.dropped_frames if recorder is not None else 0,
             time.monotonic() - wall0,
         )
         writer.finish(

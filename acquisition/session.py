@@ -14,16 +14,16 @@ import numpy as np
 
 import elps
 from elps.acquisition.backend import Backend
-from elps.acquisition.control import (
-    AUTHORS_KALMAN_QN,
-    AUTHORS_KALMAN_RN,
-    MPCController,
-    MPCGains,
-    authors_weights,
-    design_mpc,
-    kalman_predictor_gain,
+from elps.acquisition.capture import (
+    FRAME_COLUMNS,
+    CaptureThread,
+    FrameRecorder,
+    FrameSource,
+    open_frame_source,
 )
+from elps.acquisition.control import MPCController, MPCGains
 from elps.acquisition.delay import CommandDelay, DelayCompensatedMPC
+from elps.acquisition.design import Design, design, load_gains
 from elps.acquisition.link import LinkBackend
 from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
 from elps.acquisition.model import StateSpaceModel, load_model, model_to_dict, reference_model_path
@@ -79,15 +79,59 @@ def resolve_model(protocol: Protocol, backend: str) -> StateSpaceModel:
     return load_model(path).resample(Ts)
 
 
-def design_controller(protocol: Protocol, model: StateSpaceModel) -> tuple[MPCGains, np.ndarray]:
-    """MPC gains and observer gain L for ``model`` per the protocol's controller section."""
+def protocol_design(protocol: Protocol, model: StateSpaceModel) -> Design:
+    """MPC and observer for ``model`` per the protocol's controller section (``design``)."""
     cfg = protocol.controller
-    Q_auth, R_auth = authors_weights(cfg.Hp)
-    Q = Q_auth if cfg.Q_diagonal == "authors" else [np.diag(q) for q in cfg.Q_diagonal]
-    R = R_auth if cfg.R_diagonal == "authors" else [np.diag(r) for r in cfg.R_diagonal]
-    Qn = AUTHORS_KALMAN_QN if cfg.kalman_Qn == "authors" else cfg.kalman_Qn * np.eye(model.m)
-    Rn = AUTHORS_KALMAN_RN if cfg.kalman_Rn == "authors" else np.diag(cfg.kalman_Rn)
-    return design_mpc(model, cfg.Hp, Q, R), kalman_predictor_gain(model, Qn, Rn)
+    weights = {
+        key: value
+        for key, value in (("Q_diagonal", cfg.Q_diagonal), ("R_diagonal", cfg.R_diagonal))
+        if value != "authors"
+    }
+    kalman = tuple(None if v == "authors" else v for v in (cfg.kalman_Qn, cfg.kalman_Rn))
+    return design(model, Hp=cfg.Hp, weights=weights, kalman=kalman)
+
+
+def design_controller(protocol: Protocol, model: StateSpaceModel) -> tuple[MPCGains, np.ndarray]:
+    """MPC gains and observer gain L of ``protocol_design``."""
+    result = protocol_design(protocol, model)
+    return result.gains, result.L
+
+
+def gains_path(protocol: Protocol) -> Path | None:
+    """The protocol's ``controller.gains`` file (relative to the protocol file), or None."""
+    if protocol.controller.gains is None:
+        return None
+    path = Path(protocol.controller.gains)
+    if not path.is_absolute() and Path(protocol.source).is_file():
+        path = Path(protocol.source).parent / path
+    return path
+
+
+def resolve_design(protocol: Protocol, backend: str) -> Design:
+    """The controller of a run: ``controller.gains`` when given, else designed from the
+    protocol's model (``resolve_model``) and controller settings (``protocol_design``).
+
+    Loaded gains must be for the protocol's ``loop_rate_hz`` and ``controller.Hp``; they carry
+    their own model, weights and observer, so the protocol's ``model``, ``Q_diagonal``,
+    ``R_diagonal``, ``kalman_Qn`` and ``kalman_Rn`` are then not used.
+    """
+    path = gains_path(protocol)
+    if path is None:
+        return protocol_design(protocol, resolve_model(protocol, backend))
+    loaded = load_gains(path)
+    if not math.isclose(loaded.rate_hz, protocol.loop_rate_hz, rel_tol=1e-9):
+        raise InputError(
+            f"controller.gains {path}: designed for {loaded.rate_hz:.6g} Hz but the protocol's "
+            f"loop_rate_hz is {protocol.loop_rate_hz:.6g}; set loop_rate_hz: "
+            f"{loaded.rate_hz:.6g} or redesign with elps-design --rate {protocol.loop_rate_hz:g}"
+        )
+    if loaded.Hp != protocol.controller.Hp:
+        raise InputError(
+            f"controller.gains {path}: horizon Hp = {loaded.Hp} but the protocol's controller.Hp "
+            f"is {protocol.controller.Hp}; set controller.Hp: {loaded.Hp} or redesign with that Hp"
+        )
+    log.info("controller gains from %s (model, weights and observer as designed there)", path)
+    return loaded
 
 
 def default_run_dir(protocol: Protocol, root: Path = Path("runs")) -> Path:
@@ -111,6 +155,41 @@ def _copy_tables(protocol: Protocol, run_dir: Path) -> None:
                 shutil.copyfile(waveform.path, target)
 
 
+def _live_camera(protocol: Protocol, backend: str) -> FrameSource | None:
+    """The camera of a hardware run (``camera.source``), opened before anything moves.
+
+    None without a camera and on the sim backend, whose simulated camera films in simulated
+    time. On hardware, source 'sim' means no camera: the simulated camera exists only inside
+    the sim backend (an emulator does not film), so the run has no video (a warning says so).
+    """
+    cam = protocol.camera
+    if not cam.enabled:
+        return None
+    if backend == "sim":
+        if cam.source != "sim":
+            raise InputError(
+                f"camera.source {cam.source!r}: the sim backend films with its simulated "
+                "camera; use source 'sim' there (live cameras are for --backend uno32|link)"
+            )
+        return None
+    if cam.source == "sim":
+        log.warning(
+            "backend %s: camera.source is 'sim', but the simulated camera exists only on the "
+            "sim backend: the run has no video (set camera.source to a camera index, a "
+            "stream URL or a video file)",
+            backend,
+        )
+        return None
+    protocol_file = Path(protocol.source)
+    return open_frame_source(cam, protocol_file.parent if protocol_file.is_file() else None)
+
+
+def _camera_geometry(source: FrameSource) -> dict[str, float]:
+    """The frame rate and size a live camera delivers (they override the camera section's
+    in the run's metadata and the stored video)."""
+    return {"fps": source.fps, "width_px": source.width_px, "height_px": source.height_px}
+
+
 @dataclass(frozen=True)
 class SerialOptions:
     """How to reach a rig over a serial port (``uno32`` and ``link`` backends).
@@ -121,6 +200,8 @@ class SerialOptions:
     reset_wait_s : uno32: wait after opening the port while the board resets.
     timeout_s : longest wait for the next line/sample during a run before it is a fault.
     start_timeout_s : longest wait for the handshake and the first tick.
+    realtime_priority : link: run the control loop under SCHED_FIFO at this priority
+        (``elps.acquisition.scheduling``; needs the privilege); None: normal scheduling.
     """
 
     port: str | None = None
@@ -128,6 +209,7 @@ class SerialOptions:
     reset_wait_s: float = 7.0
     timeout_s: float = 0.2
     start_timeout_s: float = 10.0
+    realtime_priority: int | None = None
 
 
 BACKENDS = ("sim", "uno32", "link")
@@ -175,8 +257,9 @@ def acquire(
         raise InputError(
             f"command_delay_ticks = {command_delay_ticks}: expected 0 or 1, on the sim backend"
         )
-    model = resolve_model(protocol, backend_name)
-    gains, L = design_controller(protocol, model)
+    controller_design = resolve_design(protocol, backend_name)
+    gains_file = gains_path(protocol)
+    model, gains, L = controller_design.model, controller_design.gains, controller_design.L
     controller = MPCController(gains, L, protocol.controller.u_limit_V)
     refs = reference_arrays(protocol)
     run_dir = Path(out) if out is not None else default_run_dir(protocol)
@@ -196,6 +279,7 @@ def acquire(
             protocol.loop_rate_hz,
             timeout_s=opts.timeout_s,
             handshake_timeout_s=opts.start_timeout_s,
+            realtime_priority=opts.realtime_priority,
         )
     else:
         board = Uno32Port(
@@ -214,9 +298,8 @@ def acquire(
     if delay:
         controller = DelayCompensatedMPC(controller)
     cam = protocol.camera
-    record_video = cam.enabled and backend_name == "sim"
-    if cam.enabled and not record_video:
-        log.warning("backend %s: no camera source yet; the run has no video", backend_name)
+    source = _live_camera(protocol, backend_name)
+    record_video = cam.enabled and (backend_name == "sim" or source is not None)
     metadata = {
         "package_version": elps.__version__,
         "protocol_file": str(Path(protocol_path).resolve()),
@@ -243,9 +326,14 @@ def acquire(
             "Q": gains.Q,
             "R": gains.R,
             "runs_on": "board (compiled in)" if rig is None else "host",
+            "file": str(gains_file.resolve()) if gains_file is not None else None,
         },
         "vessel_properties": vessel_properties,
-        "camera": {**cam.model_dump(), "readout_latency_s": FRAME_READOUT_S}
+        "camera": (
+            {**cam.model_dump(), "readout_latency_s": FRAME_READOUT_S}
+            if source is None
+            else {**cam.model_dump(), **_camera_geometry(source)}
+        )
         if record_video
         else None,
     }
@@ -258,18 +346,24 @@ def acquire(
         truth_transform=rig.truth_from_raw if rig is not None else None,
     )
     _copy_tables(protocol, run_dir)
+    geometry = _camera_geometry(source) if source is not None else cam.model_dump()
     video = (
         VideoWriter(
             run_dir / "camera",
-            cam.fps,
-            cam.width_px,
-            cam.height_px,
+            geometry["fps"],
+            geometry["width_px"],
+            geometry["height_px"],
             cam.codec,
-            segment_frames=max(1, round(cam.segment_s * cam.fps)),
+            segment_frames=max(1, round(cam.segment_s * geometry["fps"])),
         )
         if record_video
         else None
     )
+    capture = None
+    if source is not None:  # the capture thread records the live camera, not the loop
+        table = writer.add_table("camera/frames", FRAME_COLUMNS, "camera frame times")
+        clock = board.host_clock_s if board is not None else rig.host_clock_s
+        capture, video = CaptureThread(source, FrameRecorder(video, table), clock), None
     log.info("run directory %s", run_dir)
     if rig is None:
         outcome = run_board_mpc(
@@ -279,6 +373,7 @@ def acquire(
             Hp=gains.Hp,
             u_limit_V=protocol.controller.u_limit_V,
             progress=progress,
+            capture=capture,
         )
         return Acquisition(run_dir, outcome)
     outcome = run_protocol(
@@ -294,5 +389,6 @@ def acquire(
         realtime=realtime,
         progress=progress,
         command_delay_ticks=delay,
+        capture=capture,
     )
     return Acquisition(run_dir, outcome)

@@ -34,6 +34,7 @@ import serial
 from tqdm import tqdm
 
 from elps.acquisition.backend import Backend
+from elps.acquisition.capture import CaptureThread
 from elps.acquisition.loop import (
     FLAG_U1_SATURATED,
     FLAG_U2_SATURATED,
@@ -154,6 +155,10 @@ class Uno32Port:
     def host_time_s(self) -> float:
         """Host time (s since ``open``) of the last line received."""
         return self.t_line_s
+
+    def host_clock_s(self) -> float:
+        """Host time now, on the clock of ``host_time_s`` (for the camera's frames)."""
+        return time.monotonic() - self._t0
 
     def write(self, data: bytes) -> None:
         """Send bytes; a lost link is a RigFault."""
@@ -307,6 +312,7 @@ def run_board_mpc(
     Hp: int,
     u_limit_V: float = 10.0,
     progress: bool = True,
+    capture: CaptureThread | None = None,
 ) -> RunOutcome:
     """Run the references with the MPC on the board (mode ``c``) and log every line.
 
@@ -315,7 +321,8 @@ def run_board_mpc(
     window), and after line k the pair for step k + Hp + 1 (the last one repeated). Each line
     becomes a control record: references, filtered outputs, u, x, p and the valve as the board
     printed them (%.3f), host arrival time, device time k / loop rate (the board's timer),
-    and no observer estimate (NaN; the board does not print it).
+    and no observer estimate (NaN; the board does not print it). ``capture`` (the camera) starts
+    once the board has reset and stops when the run ends.
     """
     n_ticks = len(refs.t_s)
     tick_s = float(refs.t_s[1] - refs.t_s[0]) if n_ticks > 1 else 1.0
@@ -332,6 +339,8 @@ def run_board_mpc(
     try:
         for line in board.open():
             events.write(board.host_time_s(), 0, "device", line)
+        if capture is not None:
+            capture.start()
         board.select("c", n_ticks + 1)
         board.send_pairs(ref_pad[: Hp + 1])
         while True:
@@ -400,11 +409,22 @@ def run_board_mpc(
         if safe is None:
             board.reset()
             safe = _BOARD_RESET
-        events.write(board.host_time_s(), k, "safe_state", safe)
         board.close()
         bar.close()
-        outcome = RunOutcome(status, reason, k, 0, 0, time.monotonic() - wall0)
+        frames = dropped = 0
+        if capture is not None:
+            capture.stop()
+            for t_event, message, fields in capture.events:
+                events.write(t_event, k, "camera", message, **fields)
+            frames, dropped = capture.recorder.stored, capture.recorder.dropped_frames
+        events.write(board.host_time_s(), k, "safe_state", safe)
+        outcome = RunOutcome(status, reason, k, frames, dropped, time.monotonic() - wall0)
         writer.finish(
-            status, reason, ticks=k, frames=0, dropped_frames=0, wall_s=round(outcome.wall_s, 3)
+            status,
+            reason,
+            ticks=k,
+            frames=frames,
+            dropped_frames=dropped,
+            wall_s=round(outcome.wall_s, 3),
         )
     return outcome

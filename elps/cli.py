@@ -91,15 +91,21 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
 
 
 def process_main(argv: Sequence[str] | None = None) -> int:
-    """``elps-process RUN_DIR [RUN_DIR ...] [--window-s 5] [--diameter auto] [--quiet]``.
+    """``elps-process RUN_DIR [RUN_DIR ...] [--window-s 5] [--diameter auto]
+    [--scheduler ADDRESS] [--cohort-out DIR] [--quiet]``.
 
-    Processes each run in turn (docs/processing.md) and prints its ``processed/`` folder.
-    Returns 0 when every run was processed, 2 when any could not be (the others still are).
+    Processes the runs (docs/processing.md) and writes each one's report (``report.html``,
+    ``report.pdf``) into its ``processed/`` folder; several runs in parallel on a Dask
+    LocalCluster, or on the cluster at ``--scheduler`` (``serial``: one after the other),
+    and then a cohort report (docs/reports.md). Prints each run's ``processed/`` folder, then
+    the cohort folder. Returns 0 when every run was processed, 2 when any could not be (the
+    others still are).
     """
     parser = argparse.ArgumentParser(
         prog="elps-process",
         description="Synchronise, track diameter, compute windowed flow and shear stress and "
-        "trend fits; writes RUN_DIR/processed/.",
+        "trend fits; writes RUN_DIR/processed/ with report.html and report.pdf, and a cohort "
+        "report for several runs.",
     )
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories")
     parser.add_argument(
@@ -116,26 +122,49 @@ def process_main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="Q_mean is Eq. 9 alone (no correction for the compliances' storage)",
     )
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Dask scheduler of an existing cluster, e.g. tcp://host:8786; 'serial' for no "
+        "Dask (default: a local cluster when there are several runs)",
+    )
+    parser.add_argument(
+        "--cohort-out",
+        default=None,
+        metavar="DIR",
+        help="folder of the cohort report (default: cohort/ under the runs' common parent)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from elps.processing.pipeline import OUTPUT_DIR, process_run
+    from elps.reports.cohort import write_runs_cohort
+    from elps.reports.parallel import process_runs
 
+    options = {
+        "window_s": args.window_s,
+        "diameter": args.diameter,
+        "compliance_correction": not args.no_compliance_correction,
+    }
+    try:
+        results = process_runs(
+            args.run_dirs, scheduler=args.scheduler, progress=not args.quiet, **options
+        )
+    except InputError as exc:
+        print(f"elps-process: {exc}", file=sys.stderr)
+        return 2
     code = 0
-    for run_dir in args.run_dirs:
-        try:
-            process_run(
-                run_dir,
-                window_s=args.window_s,
-                diameter=args.diameter,
-                compliance_correction=not args.no_compliance_correction,
-                progress=not args.quiet,
-            )
-        except InputError as exc:
-            print(f"elps-process: {exc}", file=sys.stderr)
+    done = []
+    for run_dir, result in zip(args.run_dirs, results, strict=True):
+        if isinstance(result, InputError):
+            print(f"elps-process: {result}", file=sys.stderr)
             code = 2
             continue
-        print(f"{run_dir.rstrip('/')}/{OUTPUT_DIR}")
+        done.append(result)
+        print(f"{run_dir.rstrip('/')}/{result.processed_dir.name}/report.html")
+    if len(done) >= 2:
+        cohort = write_runs_cohort(done, args.cohort_out)
+        print(cohort.out_dir / "cohort_report.html")
     return code
 
 
@@ -215,10 +244,165 @@ def emulate_main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def design_main(argv: Sequence[str] | None = None) -> int:
+    """``elps-design MODEL.json [--rate HZ] [--Hp N] [--weights FILE] [--out DIR]
+    [--protocol P]``: gains.json, elps_gains.h and a closed-loop preview (preview.png)."""
+    parser = argparse.ArgumentParser(
+        prog="elps-design",
+        description="Design the MPC and observer (Eqs. 2-8) for a plant model; write gains.json, "
+        "the firmware's C header and a closed-loop preview on the simulated rig.",
+    )
+    parser.add_argument("model", help="model JSON (reference layout), or 'reference'")
+    parser.add_argument(
+        "--rate", type=float, default=None, help="loop rate in Hz (default: the model's own)"
+    )
+    parser.add_argument("--Hp", type=int, default=5, help="prediction horizon (default 5)")
+    parser.add_argument(
+        "--weights",
+        default=None,
+        help="YAML/JSON with Q_diagonal, R_diagonal (or Q_diagonal_ramps), kalman_Qn, kalman_Rn "
+        "(default: the authors')",
+    )
+    parser.add_argument(
+        "--out", default=None, help="output directory (default: designs/<model>_<rate>Hz)"
+    )
+    parser.add_argument(
+        "--protocol",
+        default="fig4_triad",
+        help="protocol for the preview, a YAML file or a shipped name (default fig4_triad)",
+    )
+    parser.add_argument("--seed", type=int, default=None, help="preview seed")
+    parser.add_argument("--no-preview", action="store_true", help="skip the simulated preview")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from pathlib import Path
+
+    from elps.acquisition.design import (
+        design,
+        preview,
+        preview_figure,
+        read_weights,
+        save_gains,
+        write_gains_header,
+    )
+    from elps.acquisition.model import load_model, reference_model_path
+
+    try:
+        model_path = reference_model_path() if args.model == "reference" else Path(args.model)
+        weights, kalman = read_weights(args.weights) if args.weights else (None, None)
+        result = design(
+            load_model(model_path), rate_hz=args.rate, Hp=args.Hp, weights=weights, kalman=kalman
+        )
+        out = (
+            Path(args.out)
+            if args.out
+            else Path("designs") / f"{model_path.stem}_{result.rate_hz:g}Hz"
+        )
+        gains_file = save_gains(result, out / "gains.json")
+        print(gains_file)
+        print(write_gains_header(result, out / "elps_gains.h", str(model_path)))
+        if not args.no_preview:
+            run = preview(gains_file, args.protocol, out / "preview_run", seed=args.seed)
+            title = (
+                f"{model_path.name} at {result.rate_hz:g} Hz, Hp = {result.Hp}: "
+                f"{Path(args.protocol).stem} in the simulator"
+            )
+            print(preview_figure(run, out / "preview.png", title))
+            print(
+                f"preview {args.protocol}: RMS error dP {run.rms_dP_cmH2O:.4f} cmH2O, "
+                f"Pavg {run.rms_Pavg_cmH2O:.4f} cmH2O (run {run.run_dir})"
+            )
+    except InputError as exc:
+        print(f"elps-design: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def identify_main(argv: Sequence[str] | None = None) -> int:
+    """``elps-identify RUN_DIR|CSV [--order 6] [--out DIR]`` or ``elps-identify --excite
+    [--protocol P] [--duration-s 30] [--out DIR]``: model.json and the identification figures."""
+    parser = argparse.ArgumentParser(
+        prog="elps-identify",
+        description="Identify the rig's model (u1, u2 -> dP, Pavg) from an excitation record; "
+        "writes model.json (reference layout) and figures (validation, singular values, "
+        "SISO velocity-to-dP model with settling time and flow window).",
+    )
+    parser.add_argument(
+        "source", nargs="?", help="run directory or CSV (t_s, u1, u2, p1, p2 or dP, Pavg)"
+    )
+    parser.add_argument("--order", type=int, default=6, help="model order (default 6)")
+    parser.add_argument(
+        "--siso-order", type=int, default=3, help="order of the SISO velocity-to-dP model"
+    )
+    parser.add_argument(
+        "--fraction",
+        type=float,
+        default=0.5,
+        help="share of the record used to estimate; the rest validates (default 0.5)",
+    )
+    parser.add_argument("--out", default=None, help="output directory (default: identification)")
+    parser.add_argument(
+        "--excite",
+        action="store_true",
+        help="first run an open-loop random binary excitation on the simulated rig "
+        "(written to OUT/excitation_run)",
+    )
+    parser.add_argument("--protocol", default=None, help="--excite: protocol with the rig config")
+    parser.add_argument("--duration-s", type=float, default=30.0, help="--excite: record length")
+    parser.add_argument("--amplitude-V", type=float, default=0.6, help="--excite: RBS level")
+    parser.add_argument("--band-hz", type=float, default=30.0, help="--excite: RBS band edge")
+    parser.add_argument("--rate-hz", type=float, default=300.0, help="--excite: sampling rate")
+    parser.add_argument("--seed", type=int, default=None, help="--excite: seed")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from pathlib import Path
+
+    from elps.acquisition.identification import excitation_run, identify_record, read_record
+
+    if (args.source is None) == (not args.excite):
+        parser.error("give a RUN_DIR or CSV, or --excite (not both)")
+    out = Path(args.out or "identification")
+    try:
+        source = args.source
+        if args.excite:
+            source = excitation_run(
+                out / "excitation_run",
+                args.protocol,
+                duration_s=args.duration_s,
+                amplitude_V=args.amplitude_V,
+                band_hz=args.band_hz,
+                rate_hz=args.rate_hz,
+                seed=args.seed,
+            )
+            print(source)
+        result = identify_record(
+            read_record(source), args.order, out, args.fraction, siso_order=args.siso_order
+        )
+    except InputError as exc:
+        print(f"elps-identify: {exc}", file=sys.stderr)
+        return 2
+    for path in result.files.values():
+        print(path)
+    fit = result.fit_simulation_percent
+    print(f"validation fit (free simulation): dP {fit[0]:.1f} %, Pavg {fit[1]:.1f} %")
+    if result.siso is not None:
+        print(
+            f"SISO velocity-to-dP model: 2 % settling time {result.siso.settling_time_s:.3f} s, "
+            f"flow window > {result.siso.window_s:.2f} s (paper: about 0.3 s and 5 s)"
+        )
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m elps.cli COMMAND ...`` for the console scripts (``acquire``, ``process``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = {"acquire": acquire_main, "process": process_main, "emulate": emulate_main}
+    commands = {
+        "acquire": acquire_main,
+        "process": process_main,
+        "emulate": emulate_main,
+        "design": design_main,
+        "identify": identify_main,
+    }
     if not argv or argv[0] not in commands:
         print(f"usage: python -m elps.cli {{{','.join(commands)}}} ...", file=sys.stderr)
         return 2

@@ -12,9 +12,10 @@ import pytest
 import yaml
 
 import elps
-from elps.acquisition.emulator import LinkEmulator, Uno32Emulator
+from elps.acquisition.emulator import LinkEmulator, Uno32Emulator, next_tick_due_s
 from elps.acquisition.link import (
     STATUS_CMD_MISSED,
+    STATUS_OVERRUN,
     STATUS_WATCHDOG,
     Command,
     FrameReader,
@@ -163,9 +164,7 @@ def test_device_watchdog_and_missed_command_bits():
     """The host answers samples 0..3, then goes silent. Command 3 takes effect at tick 4;
     sample 5 says 'command missed' (command 3 still applied); at the second tick without a
     command (6) the device sets 0 V, releases the valve and says so."""
-    data = {"name": "w", "stages": [{"name": "a", "duration_s": 10, "dP": 0, "Pavg": 0}]}
-    protocol = elps.acquisition.protocol.parse_protocol(yaml.safe_dump(data))
-    emulator = LinkEmulator(protocol, lockstep_timeout_s=0.05)
+    emulator = LinkEmulator(_idle_protocol(), lockstep_timeout_s=0.05)
     emulator.start()
     port, receive = _link_session(emulator)
     try:
@@ -189,6 +188,82 @@ def test_device_watchdog_and_missed_command_bits():
     finally:
         port.close()
         emulator.stop()
+    time.sleep(0.1)
+
+
+def _idle_protocol():
+    data = {"name": "w", "stages": [{"name": "a", "duration_s": 10, "dP": 0, "Pavg": 0}]}
+    return elps.acquisition.protocol.parse_protocol(yaml.safe_dump(data))
+
+
+def test_watchdog_is_armed_by_the_first_command_not_by_start():
+    """No command for samples 0..4: 0 V held, nothing flagged, no watchdog. The first command
+    (answering sample 4) acts at tick 5 and arms the watchdog: silence then trips it at the
+    second tick without a command (7)."""
+    emulator = LinkEmulator(_idle_protocol(), lockstep_timeout_s=0.1)
+    emulator.start()
+    port, receive = _link_session(emulator)
+    try:
+        port.write(Hello().frame())
+        receive(HelloAck)
+        port.write(Start().frame())
+        for k in range(5):
+            sample = receive(Sample)
+            assert (sample.seq, sample.status, sample.valve) == (k, 0, 0)
+        port.write(Command(4, 1000, -1000, 1).frame())
+        sample = receive(Sample)
+        assert (sample.seq, sample.status, sample.valve) == (5, 0, 1)
+        assert not [e for e in emulator.log if e["kind"] == "safe"]
+        assert receive(Sample).status == STATUS_CMD_MISSED  # sample 6
+        sample = receive(Sample)
+        assert sample.seq == 7 and sample.status & STATUS_WATCHDOG and sample.valve == 0
+        safe = [e for e in emulator.log if e["kind"] == "safe"]
+        assert safe[0]["tick"] == 7 and "watchdog" in safe[0]["message"]
+    finally:
+        port.close()
+        emulator.stop()
+    time.sleep(0.1)
+
+
+def test_tick_timing_rule():
+    T = 1 / 160
+    assert next_tick_due_s(0.0, 0.001, T) == (T, False)
+    assert next_tick_due_s(0.0, T / 2, T) == (T, False)
+    assert next_tick_due_s(0.0, 0.004, T) == (0.004 + T, True)  # > T/2 late: restart
+
+
+def test_a_late_realtime_tick_is_flagged_and_not_followed_by_a_burst():
+    """The emulator stalls 30 ms after sample 20 (its process is descheduled): sample 21 goes
+    out late, so the timer restarts from it and sample 22 says OVERRUN. The host answers every
+    sample at once; a long watchdog keeps a busy machine's own misses from ending the test
+    (whose other overruns, if any, are not checked)."""
+    emulator = LinkEmulator(_idle_protocol(), realtime=True, watchdog_ticks=255)
+    step = emulator.sim.step
+
+    def slow_step(drive, valve):
+        if emulator._seq == 20:
+            time.sleep(0.03)
+        return step(drive, valve)
+
+    emulator.sim.step = slow_step
+    emulator.start()
+    port, receive = _link_session(emulator)
+    try:
+        port.write(Hello().frame())
+        receive(HelloAck)
+        port.write(Start().frame())
+        status = []
+        for k in range(30):
+            sample = receive(Sample)
+            assert sample.seq == k
+            status.append(sample.status)
+            port.write(Command(k, 0, 0, 0).frame())
+    finally:
+        port.close()
+        emulator.stop()
+    assert status[22] & STATUS_OVERRUN
+    late = [e["message"] for e in emulator.log if e["kind"] == "overrun" and e["tick"] == 21]
+    assert len(late) == 1 and float(late[0].split()[4]) >= 30 - 1000 / 160, late  # ms
     time.sleep(0.1)
 
 

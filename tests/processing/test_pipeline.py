@@ -168,7 +168,7 @@ def test_core_does_not_import_processing():
 
 def test_elps_process_command(plain_run, tmp_path, capsys):
     assert process_main([str(plain_run), "--quiet"]) == 0
-    assert capsys.readouterr().out.strip() == f"{plain_run}/processed"
+    assert capsys.readouterr().out.strip() == f"{plain_run}/processed/report.html"
     assert process_main([str(tmp_path), str(plain_run), "--quiet", "--window-s", "3"]) == 2
     captured = capsys.readouterr()
     assert "not a run directory" in captured.err and str(plain_run) in captured.out

@@ -1,0 +1,81 @@
+"""Cohort reports: vessel names, the stages compared, the paired tests (against scipy) and
+the files, with the chart rendered where pdftoppm/Chromium are present."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from rendering import chromium_images, pdf_pages_as_png
+from scipy import stats
+
+from elps.errors import InputError
+from elps.reports.cohort import (
+    cohort_table,
+    common_parent,
+    compared_stages,
+    vessel_ids,
+    write_cohort_report,
+)
+
+NO_FLOW = [6.0, 5.2, 7.1, 6.4, 5.8]
+FLOW = [4.1, 4.5, 5.0, 4.2, 4.9]
+
+
+def _metrics(no_flow: float, flow: float) -> pd.DataFrame:
+    table = pd.DataFrame(
+        {"frequency": [7.0, no_flow, flow], "EF": [0.3, 0.3, 0.2 + flow / 100]},
+        index=pd.Index(["equilibrate", "no_flow", "flow"], name="stage"),
+    )
+    return table
+
+
+def test_common_parent_and_vessel_ids(tmp_path):
+    runs = [tmp_path / "a" / "run", tmp_path / "b" / "run"]
+    assert common_parent(runs) == tmp_path
+    assert vessel_ids(runs) == ["a/run", "b/run"]
+    assert vessel_ids([tmp_path / "x", tmp_path / "y"]) == ["x", "y"]
+    assert common_parent([tmp_path / "x"]) == tmp_path
+    with pytest.raises(InputError):
+        common_parent([])
+
+
+def test_compared_stages():
+    table = cohort_table({"v1": _metrics(6, 4), "v2": _metrics(5, 4)})
+    assert compared_stages(table) == ("no_flow", "flow")
+    other = cohort_table({"v1": _metrics(6, 4).rename(index={"no_flow": "a", "flow": "b"})})
+    assert compared_stages(other) == ("equilibrate", "a")
+    assert compared_stages(cohort_table({})) is None
+
+
+def test_paired_frequency_test_and_files(tmp_path):
+    pairs = enumerate(zip(NO_FLOW, FLOW, strict=True))
+    metrics = {f"seed{k}": _metrics(a, b) for k, (a, b) in pairs}
+    report = write_cohort_report(metrics, tmp_path / "cohort")
+    freq = report.tests.loc["frequency"]
+    ref = stats.ttest_rel(NO_FLOW, FLOW)
+    assert freq["n"] == 5
+    assert freq["p"] == pytest.approx(ref.pvalue)
+    assert freq["t"] == pytest.approx(ref.statistic)
+    assert freq["mean_a"] == pytest.approx(np.mean(NO_FLOW))
+    assert freq["sem_b"] == pytest.approx(stats.sem(FLOW))
+    assert report.tests.index.tolist() == ["frequency", "EF"]  # the values in the tables
+    for path in report.files:
+        assert path.is_file()
+    records = json.loads((tmp_path / "cohort" / "cohort_tests.json").read_text())
+    assert records[0]["value"] == "frequency" and records[0]["p"] == pytest.approx(ref.pvalue)
+    csv = pd.read_csv(tmp_path / "cohort" / "cohort_tests.csv", index_col="value")
+    assert csv.loc["frequency", "p"] == pytest.approx(ref.pvalue)
+    back = pd.read_csv(tmp_path / "cohort" / "cohort_metrics.csv", index_col=["vessel", "stage"])
+    assert back.loc[("seed2", "flow"), "frequency"] == FLOW[2]
+    assert len(pdf_pages_as_png(report.out_dir / "cohort_report.pdf", tmp_path / "png")) == 4
+    assert chromium_images(report.out_dir / "cohort_report.html", tmp_path) == (1, 0)
+
+
+def test_runs_without_diameter_give_a_cohort_report_without_tests(tmp_path):
+    report = write_cohort_report({"a": pd.DataFrame(), "b": pd.DataFrame()}, tmp_path)
+    assert report.stages is None and report.tests.empty and report.table.empty
+    assert json.loads((tmp_path / "cohort_tests.json").read_text()) == []
+    assert "no tests" in (tmp_path / "cohort_report.html").read_text()
