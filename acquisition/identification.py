@@ -95,7 +95,7 @@ def excitation_run(
     out: str | Path,
     protocol: str | Path | None = None,
     *,
-    duration_s: float = 30.0,
+    duration_s: float = 60.0,
     amplitude_V: float = 0.6,
     band_hz: float = 30.0,
     rate_hz: float = 300.0,

@@ -9,7 +9,7 @@
 3. The SISO velocity-to-dP model (Eq. A.1): 2 % settling time and flow window beside the
    paper's ~0.3 s and 5 s.
 
-    python benchmarks/bench_design.py [--duration-s 30] [--seed 0] [--protocol fig4_triad]
+    python benchmarks/bench_design.py [--duration-s 60] [--seed 0] [--protocol fig4_triad]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ ACCEPT_RATIO = 1.2
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration-s", type=float, default=30.0, help="excitation record, s")
+    parser.add_argument("--duration-s", type=float, default=60.0, help="excitation record, s")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--protocol", default="fig4_triad")
     parser.add_argument("--order", type=int, default=6)

@@ -320,7 +320,7 @@ def design_main(argv: Sequence[str] | None = None) -> int:
 
 def identify_main(argv: Sequence[str] | None = None) -> int:
     """``elps-identify RUN_DIR|CSV [--order 6] [--out DIR]`` or ``elps-identify --excite
-    [--protocol P] [--duration-s 30] [--out DIR]``: model.json and the identification figures."""
+    [--protocol P] [--duration-s 60] [--out DIR]``: model.json and the identification figures."""
     parser = argparse.ArgumentParser(
         prog="elps-identify",
         description="Identify the rig's model (u1, u2 -> dP, Pavg) from an excitation record; "
@@ -348,7 +348,7 @@ def identify_main(argv: Sequence[str] | None = None) -> int:
         "(written to OUT/excitation_run)",
     )
     parser.add_argument("--protocol", default=None, help="--excite: protocol with the rig config")
-    parser.add_argument("--duration-s", type=float, default=30.0, help="--excite: record length")
+    parser.add_argument("--duration-s", type=float, default=60.0, help="--excite: record length")
     parser.add_argument("--amplitude-V", type=float, default=0.6, help="--excite: RBS level")
     parser.add_argument("--band-hz", type=float, default=30.0, help="--excite: RBS band edge")
     parser.add_argument("--rate-hz", type=float, default=300.0, help="--excite: sampling rate")
