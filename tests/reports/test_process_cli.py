@@ -54,7 +54,7 @@ def test_several_runs_on_dask_match_serial_and_give_a_cohort(runs, tmp_path, cap
     with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
         argv = [*map(str, runs), "--quiet", "--scheduler", cluster.scheduler_address]
         assert process_main([*argv, "--cohort-out", str(tmp_path / "c")]) == 0
-    assert capsys.readouterr().out.split()[-1] == str(tmp_path / "c")
+    assert capsys.readouterr().out.split()[-1] == str(tmp_path / "c" / "cohort_report.html")
     assert [_outputs(r) for r in runs] == serial
     assert (tmp_path / "c" / "cohort_tests.csv").read_text() == serial_tests
     for run in runs:
