@@ -1,14 +1,14 @@
 """Real-time scheduling of the thread that keeps a serial link's deadlines (Linux).
 
-On a busy machine a control loop in the normal scheduling class waits behind every other
-runnable process: on the 2-core benchmark machine with a load average of 5, a plain 160 Hz
-sleep loop woke more than a whole period late 1-2 % of the time, but never more than 0.05
-ms late under SCHED_FIFO (``benchmarks/bench_link.py``). The link backend and the device
-emulators can therefore run their tick thread under SCHED_FIFO (opt-in; it needs root,
-CAP_SYS_NICE or an ``rtprio`` limit, and is refused with a warning otherwise). The thread
-blocks on the port every tick, so it never takes a CPU for long; the kernel's real-time
-throttling bounds it anyway. Threads inherit the policy, so work that must not compete with
-the tick at real-time priority (camera capture) drops back with ``normal_scheduling``.
+A control loop in the normal scheduling class waits behind every other runnable process, so
+on a busy machine it misses deadlines that it would meet under SCHED_FIFO (the sleep-loop
+and link figures of ``benchmarks/bench_link.py``). The link backend and the device emulators
+can therefore run their tick thread under SCHED_FIFO (opt-in; it needs root, CAP_SYS_NICE or
+an ``rtprio`` limit, and is refused with a warning otherwise). The thread blocks on the port
+every tick, so it never holds a CPU for long; the kernel's real-time throttling bounds it
+anyway. Threads inherit the policy, so work that must not compete with the tick at real-time
+priority (camera capture) drops back with ``normal_scheduling``. Nothing here helps when the
+hypervisor of a virtual machine takes the CPU away (steal time).
 """
 
 from __future__ import annotations

@@ -2,12 +2,14 @@
 
 The device is ``LinkEmulator(realtime=True)`` in its own process (it ticks on its own timer,
 docs/link_protocol.md); the host is ``elps.acquisition.session.acquire`` with
-``--backend link`` on the first stage of the fig4 protocol, lengthened to ``--duration-s``.
+``--backend link`` on the first stage of the fig4 protocol. The machine this runs on is
+shared and its load changes from minute to minute, so the configurations compared are run
+in turns: ``--chunks`` runs each of ``--duration-s / --chunks`` seconds, interleaved.
 
 1. The machine: how late a plain sleep loop at 160 Hz wakes (the floor under any jitter here),
    in the normal scheduling class and under SCHED_FIFO (where permitted); with the share of
    CPU time the hypervisor took (steal) and the load average meanwhile.
-2. Timing runs, the device watchdog raised to 255 ticks so that a run goes on through missed
+2. Timing, the device watchdog raised to 255 ticks so that a run goes on through missed
    deadlines and counts them: host and emulator in the normal class; both under SCHED_FIFO
    (``SerialOptions.realtime_priority``); and the latter with a 640x480, 30 fps camera
    recorded beside the loop (a looped replay of a rendered vessel clip, stored as HuffYUV;
@@ -15,11 +17,12 @@ docs/link_protocol.md); the host is ``elps.acquisition.session.acquire`` with
    |period - 1/160 s| (median, p99, max), the host's response time (sample in -> command out,
    from wrapping ``LinkBackend._send``), missed command deadlines (samples flagged
    CMD_MISSED) and device overruns (OVERRUN: the emulator itself was late) per minute.
-3. The protocol's 2-tick watchdog, SCHED_FIFO and the camera: runs restarted after each trip
-   until ``--duration-s`` of running time; trips per minute and the longest run.
+3. The protocol's 2-tick watchdog under SCHED_FIFO, without and with the camera: runs
+   restarted after each trip until ``--duration-s`` of running time each; trips per minute
+   and the longest run.
 4. Bytes per tick of both protocols against the line's capacity at 921600 baud.
 
-Usage: python benchmarks/bench_link.py [--duration-s 180] [--baseline-s 30]
+Usage: python benchmarks/bench_link.py [--duration-s 180] [--chunks 18] [--baseline-s 30]
 """
 
 from __future__ import annotations
@@ -185,6 +188,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration-s", type=float, default=180.0)
     parser.add_argument("--baseline-s", type=float, default=30.0)
+    parser.add_argument("--chunks", type=int, default=18, help="interleaved runs per column")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_link_"))
     T_ms = 1e3 / RATE_HZ
@@ -209,51 +213,87 @@ def main() -> None:
     session.open_frame_source = lambda camera, base_dir: VideoFileSource(
         Path(base_dir) / camera.source, loop=True
     )
-    runs = {}
-    for priority, camera in ((0, False), (FIFO_PRIORITY, False), (FIFO_PRIORITY, True)):
-        name = ("SCHED_FIFO" if priority else "normal") + (", camera" if camera else "")
-        protocol = write_protocol(tmp, args.duration_s, camera)
-        with Machine() as machine:
-            runs[name] = Run(protocol, tmp / name, 255, priority)
-        runs[name].machine = machine
-    print(f"\n2. Link runs of {args.duration_s:g} s, device watchdog 255 ticks (ms)")
+    chunk_s = args.duration_s / args.chunks
+    plain, camera = (write_protocol(tmp, chunk_s, c) for c in (False, True))
+    configs = {
+        "normal": (0, plain),
+        "SCHED_FIFO": (FIFO_PRIORITY, plain),
+        "SCHED_FIFO, camera": (FIFO_PRIORITY, camera),
+    }
+    runs: dict[str, list[Run]] = {name: [] for name in configs}
+    with Machine() as machine:
+        for chunk in range(args.chunks):
+            for name, (priority, protocol) in configs.items():
+                runs[name].append(Run(protocol, tmp / f"{name}_{chunk}", 255, priority))
+    print(
+        f"\n2. Link runs, device watchdog 255 ticks: {args.chunks} runs of {chunk_s:g} s per "
+        f"column, interleaved ({machine}); times in ms"
+    )
     print("| | " + " | ".join(runs) + " |")
     print("|---|" + "---|" * len(runs))
+
+    def pooled(name: str, attribute: str) -> np.ndarray:
+        return np.concatenate([getattr(r, attribute) for r in runs[name]])
+
+    def per_minute(name: str, attribute: str) -> str:
+        """Pooled rate (count) [median of the runs' rates]."""
+        n = sum(getattr(r, attribute) for r in runs[name])
+        median = np.median([getattr(r, attribute) / r.minutes for r in runs[name]])
+        return f"{n / sum(r.minutes for r in runs[name]):.1f} ({n}) [{median:.1f}]"
+
     rows = [
-        ("ticks (status)", lambda r: f"{len(r.period_ms) + 1} ({r.outcome.status})"),
-        ("tick period median / p99 / max", lambda r: stats(r.period_ms)),
-        ("jitter median / p99 / max", lambda r: stats(np.abs(r.period_ms - T_ms))),
-        ("host response median / p99 / max", lambda r: stats(r.response_ms)),
-        ("missed deadlines per minute", lambda r: f"{r.missed / r.minutes:.1f} ({r.missed})"),
-        ("device overruns per minute", lambda r: f"{r.overruns / r.minutes:.1f} ({r.overruns})"),
-        ("frames stored (dropped)", lambda r: f"{r.frames} ({r.dropped_frames})"),
-        ("machine", lambda r: str(r.machine)),
+        ("ticks", lambda c: str(sum(len(r.period_ms) + 1 for r in runs[c]))),
+        ("runs aborted", lambda c: str(sum(r.outcome.status != "completed" for r in runs[c]))),
+        ("tick period median / p99 / max", lambda c: stats(pooled(c, "period_ms"))),
+        ("jitter median / p99 / max", lambda c: stats(np.abs(pooled(c, "period_ms") - T_ms))),
+        ("host response median / p99 / max", lambda c: stats(pooled(c, "response_ms"))),
+        ("missed deadlines per minute [median run]", lambda c: per_minute(c, "missed")),
+        ("device overruns per minute [median run]", lambda c: per_minute(c, "overruns")),
+        (
+            "frames stored (dropped)",
+            lambda c: (
+                f"{sum(r.frames for r in runs[c])} ({sum(r.dropped_frames for r in runs[c])})"
+            ),
+        ),
     ]
     for label, value in rows:
-        print(f"| {label} | " + " | ".join(value(r) for r in runs.values()) + " |")
+        print(f"| {label} | " + " | ".join(value(c) for c in runs) + " |")
+    for name, chunks in runs.items():
+        for reason in {r.outcome.reason for r in chunks if r.outcome.status != "completed"}:
+            print(f"{name}: {reason}")
 
-    print(f"\n3. The protocol's 2-tick watchdog, restarted after each trip, {args.duration_s:g} s")
-    protocol = write_protocol(tmp, args.duration_s, camera=True)
-    ran_s, longest_s, reasons = 0.0, 0.0, []
-    with Machine() as machine:
-        while ran_s < args.duration_s:
-            run = Run(protocol, tmp / f"watchdog_{len(reasons)}", 2, FIFO_PRIORITY)
-            run_s = (len(run.period_ms) + 1) / RATE_HZ
-            ran_s, longest_s = ran_s + run_s, max(longest_s, run_s)
-            reasons.append(run.outcome.reason or "")
-    trips = sum("watchdog" in r for r in reasons)
-    others = [r for r in reasons if r and "watchdog" not in r]
-    print("| running time | runs | watchdog trips | per minute | longest run | other stops |")
-    print("|---|---|---|---|---|---|")
     print(
-        f"| {ran_s:.0f} s | {len(reasons)} | {trips} | {trips / ran_s * 60:.1f} | "
-        f"{longest_s:.1f} s | {len(others)} |"
+        f"\n3. The protocol's 2-tick watchdog: runs of at most {chunk_s:g} s restarted after "
+        f"each trip, interleaved, until {args.duration_s:g} s of running time per column"
     )
-    print(f"machine meanwhile: {machine}")
-    for reason in sorted(set(others)):
-        print(f"other stop: {reason}")
+    watchdog = {name: configs[name] for name in ("SCHED_FIFO", "SCHED_FIFO, camera")}
+    ran_s = dict.fromkeys(watchdog, 0.0)
+    longest_s = dict.fromkeys(watchdog, 0.0)
+    reasons: dict[str, list[str]] = {name: [] for name in watchdog}
+    with Machine() as machine:
+        while min(ran_s.values()) < args.duration_s:
+            for name, (priority, protocol) in watchdog.items():
+                if ran_s[name] >= args.duration_s:
+                    continue
+                run = Run(protocol, tmp / f"watchdog {name}_{len(reasons[name])}", 2, priority)
+                run_s = (len(run.period_ms) + 1) / RATE_HZ
+                ran_s[name] += run_s
+                longest_s[name] = max(longest_s[name], run_s)
+                reasons[name].append(run.outcome.reason or "")
+    print(f"({machine})")
+    print("| | running time | runs | watchdog trips | per minute | longest run | other stops |")
+    print("|---|---|---|---|---|---|---|")
+    for name in watchdog:
+        trips = sum("watchdog" in r for r in reasons[name])
+        others = [r for r in reasons[name] if r and "watchdog" not in r]
+        print(
+            f"| {name} | {ran_s[name]:.0f} s | {len(reasons[name])} | {trips} | "
+            f"{trips / ran_s[name] * 60:.1f} | {longest_s[name]:.1f} s | {len(others)} |"
+        )
+        for reason in sorted(set(others)):
+            print(f"{name}, other stop: {reason}")
 
-    ds = runs["normal"].ds
+    ds = runs["normal"][0].ds
     capacity = BAUD / BITS_PER_BYTE / RATE_HZ
     sample = len(Sample(0, 0, 0, 0, 0, 0, 0, 0).frame())
     command = len(Command(0, 0, 0, 0).frame())
@@ -296,9 +336,6 @@ def main() -> None:
     for name, n_bytes in budget:
         t_ms = n_bytes * BITS_PER_BYTE / BAUD * 1e3
         print(f"| {name} | {n_bytes} | {t_ms:.3f} ms | {n_bytes / capacity * 100:.1f} % |")
-    for name, run in runs.items():
-        if run.outcome.status != "completed":
-            print(f"\n{name}: {run.outcome.reason}")
     print(f"\nrun directories under {tmp}; {time.strftime('%Y-%m-%d %H:%M')}")
 
 
