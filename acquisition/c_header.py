@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from elps.acquisition.control import MPCGains
+from elps.acquisition.model import ModelDimensions
 from elps.errors import InputError
 
 MATRICES = ("G", "H", "C", "L", "Kca", "K1")
@@ -45,7 +46,7 @@ _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?[fF]?$")
 
 
 @dataclass(frozen=True, eq=False)
-class FirmwareGains:
+class FirmwareGains(ModelDimensions):
     """The firmware's matrices: G (n, n), H (n, m), C (p, n), L (n, p), Kca (Hp*p, n),
     K1 (m, Hp*p), and the horizon Hp (samples)."""
 
@@ -73,21 +74,6 @@ class FirmwareGains:
                     f"{name}: expected shape {shape} for n={n}, m={m}, p={p}, Hp={self.Hp}, "
                     f"got {getattr(self, name).shape}"
                 )
-
-    @property
-    def n(self) -> int:
-        """Number of states."""
-        return self.G.shape[0]
-
-    @property
-    def m(self) -> int:
-        """Number of inputs."""
-        return self.H.shape[1]
-
-    @property
-    def p(self) -> int:
-        """Number of outputs."""
-        return self.C.shape[0]
 
     @classmethod
     def from_design(cls, gains: MPCGains, L: np.ndarray) -> FirmwareGains:

@@ -100,7 +100,7 @@ class CameraConfig(_Section):
     clock_drift_ppm: float = 100.0
     jitter_s: float = Field(0.002, ge=0)
     drop_probability: float = Field(0.002, ge=0, lt=1)
-    codec: Literal["HFYU", "FFV1", "MJPG"] = "HFYU"
+    codec: Literal["Y800", "HFYU", "FFV1", "MJPG"] = "Y800"
     segment_s: PositiveFloat = 60.0
 
 

@@ -378,15 +378,12 @@ def preview(
     gains' rate and ``controller.gains`` set to ``gains_path``; ``run_dir`` is written.
     """
     # imported here: session imports this module to run gains.json
-    from elps.acquisition.protocol import load_protocol, resolved_config, sample_protocol_path
+    from elps.acquisition.protocol import load_protocol, protocol_path, resolved_config
     from elps.acquisition.session import acquire
 
     gains_path = Path(gains_path).resolve()
     rate_hz = load_gains(gains_path).rate_hz
-    path = Path(protocol)
-    if not path.exists() and path.suffix == "" and path.parent == Path():
-        path = sample_protocol_path(path.name)
-    config = resolved_config(load_protocol(path))
+    config = resolved_config(load_protocol(protocol_path(protocol)))
     config["loop_rate_hz"] = rate_hz
     config["camera"]["enabled"] = False
     config["controller"]["gains"] = str(gains_path)

@@ -36,9 +36,9 @@ from elps.acquisition.protocol import (
     Protocol,
     Stage,
     load_protocol,
+    protocol_path,
     reference_arrays,
     resolved_config,
-    sample_protocol_path,
 )
 from elps.acquisition.sim import SimBackend
 from elps.errors import InputError
@@ -85,10 +85,7 @@ def _load(protocol: str | Path | None) -> Protocol:
     if protocol is None:
         stage = Stage(name="excitation", duration_s=1, dP=0, Pavg=0)
         return Protocol(name="identification", stages=(stage,))
-    path = Path(protocol)
-    if not path.exists() and path.suffix == "" and path.parent == Path():
-        path = sample_protocol_path(path.name)
-    return load_protocol(path)
+    return load_protocol(protocol_path(protocol))
 
 
 def excitation_run(

@@ -25,8 +25,31 @@ from elps.files import read_json
 _MATRIX_KEYS = ("G", "H", "C", "D")
 
 
+class ModelDimensions:
+    """The dimensions n, m, p of a class holding G (n, n), H (n, m) and C (p, n) of Eq. 1."""
+
+    G: np.ndarray
+    H: np.ndarray
+    C: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return self.G.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Number of inputs."""
+        return self.H.shape[1]
+
+    @property
+    def p(self) -> int:
+        """Number of outputs."""
+        return self.C.shape[0]
+
+
 @dataclass(frozen=True, eq=False)
-class StateSpaceModel:
+class StateSpaceModel(ModelDimensions):
     """A discrete-time state-space model sampled with zero-order hold every ``Ts`` seconds.
 
     Parameters
@@ -70,21 +93,6 @@ class StateSpaceModel:
         object.__setattr__(self, "Ts", float(self.Ts))
         if self.K is not None:
             object.__setattr__(self, "K", np.asarray(self.K, dtype=float).reshape(n, -1))
-
-    @property
-    def n(self) -> int:
-        """State dimension."""
-        return self.G.shape[0]
-
-    @property
-    def m(self) -> int:
-        """Number of inputs."""
-        return self.H.shape[1]
-
-    @property
-    def p(self) -> int:
-        """Number of outputs."""
-        return self.C.shape[0]
 
     def poles(self) -> np.ndarray:
         """Eigenvalues of G (discrete-time poles)."""

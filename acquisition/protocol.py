@@ -328,6 +328,15 @@ def sample_protocol_path(name: str) -> Path:
     return path
 
 
+def protocol_path(protocol: str | Path) -> Path:
+    """A protocol argument as a path: the YAML file given, or, for a bare name that is not a
+    file here (``"validation"``), the shipped protocol of that name."""
+    path = Path(protocol)
+    if not path.exists() and path.suffix == "" and path.parent == Path():
+        return sample_protocol_path(path.name)
+    return path
+
+
 # --- checks against the rig -------------------------------------------------------------
 
 

@@ -153,6 +153,16 @@ def displaced_volume_m3(cfg: RigConfig, state: np.ndarray) -> float:
     return float(cfg.plunger_area_mm2 * M_PER_MM**2 * (state[X1] + state[X2]))
 
 
+def leak_travel_mm(cfg: RigConfig, Pavg_cmH2O: np.ndarray, rate_hz: float) -> float:
+    """Plunger travel x1 + x2 (mm) that the leaks take over a run holding ``Pavg_cmH2O`` (N,)
+    at ``rate_hz``: each side leaks P / Rleak, so the pair loses 2 Pavg / Rleak (module
+    equations; P1 + P2 = 2 Pavg). The valve rule does not take this drift back; measured,
+    runs under flow reached the stroke limit after 14-41 mm of it."""
+    volume_m3 = 2.0 * float(np.sum(Pavg_cmH2O)) * PA_PER_CMH2O / rate_hz
+    area_m2 = cfg.plunger_area_mm2 * M_PER_MM**2
+    return volume_m3 / cfg.leak_resistance_Pa_s_per_m3 / area_m2 / M_PER_MM
+
+
 class SimRig:
     """The rig's hardware, advanced one control tick at a time.
 

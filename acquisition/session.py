@@ -29,12 +29,13 @@ from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
 from elps.acquisition.model import StateSpaceModel, load_model, model_to_dict, reference_model_path
 from elps.acquisition.protocol import (
     Protocol,
+    References,
     load_protocol,
     reference_arrays,
     resolved_config,
-    sample_protocol_path,
 )
-from elps.acquisition.rig import linear_model
+from elps.acquisition.protocol import protocol_path as resolve_protocol_path
+from elps.acquisition.rig import leak_travel_mm, linear_model
 from elps.acquisition.sim import FRAME_READOUT_S, SimBackend
 from elps.acquisition.uno32 import Uno32Backend, Uno32Port, run_board_mpc
 from elps.acquisition.vessel import draw_vessel, poiseuille_resistance
@@ -215,6 +216,21 @@ class SerialOptions:
 BACKENDS = ("sim", "uno32", "link")
 
 
+def _warn_leak_travel(protocol: Protocol, refs: References) -> None:
+    travel_mm = leak_travel_mm(protocol.rig, refs.Pavg, refs.rate_hz)
+    if travel_mm > protocol.rig.valve_toggle_mm:
+        log.warning(
+            "the simulated rig's leaks (rig.leak_resistance_Pa_s_per_m3 = %g) take about %.0f mm "
+            "of plunger travel over this protocol. The valve rule (toggle at "
+            "rig.valve_toggle_mm = %g mm after a zero crossing) does not take the drift back: "
+            "beyond about that much, under flow, a stage can reach the stroke limit and the run "
+            "stops at the interlock. Shorten the run, lower Pavg or raise the leak resistance",
+            protocol.rig.leak_resistance_Pa_s_per_m3,
+            travel_mm,
+            protocol.rig.valve_toggle_mm,
+        )
+
+
 def acquire(
     protocol_path: str | Path,
     out: str | Path | None = None,
@@ -236,9 +252,7 @@ def acquire(
     ``command_delay_ticks`` = 1 on the sim backend reproduces the link's one-tick command
     delay in-process (the hardware backends set it themselves).
     """
-    protocol_path = Path(protocol_path)
-    if not protocol_path.exists() and protocol_path.suffix == "" and protocol_path.parent == Path():
-        protocol_path = sample_protocol_path(protocol_path.name)
+    protocol_path = resolve_protocol_path(protocol_path)
     protocol = load_protocol(protocol_path)
     if seed is not None:
         protocol = protocol.model_copy(update={"seed": seed})
@@ -266,6 +280,7 @@ def acquire(
     board: Uno32Port | None = None
     rig: Backend | None = None
     if backend_name == "sim":
+        _warn_leak_travel(protocol, refs)
         rig = SimBackend(
             protocol.rig, protocol.vessel, protocol.camera, protocol.loop_rate_hz, protocol.seed
         )

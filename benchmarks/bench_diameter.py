@@ -99,6 +99,12 @@ def _across(frame: np.ndarray, horizontal: bool) -> np.ndarray:
     return frame if horizontal else frame.T
 
 
+def _frame(image: np.ndarray, horizontal: bool) -> np.ndarray:
+    """The inverse of :func:`_across` for a float image: a uint8 frame (rounded, clipped)."""
+    out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
+    return out if horizontal else np.ascontiguousarray(out.T)
+
+
 def add_pin(
     frame: np.ndarray,
     edges_px: tuple[float, float, float, float],
@@ -124,8 +130,7 @@ def add_pin(
     pe = (int(round(end[0] * 2**shift)), int(round(end[1] * 2**shift)))
     cv2.line(mask, pt, pe, 1.0, thickness=width_px, lineType=cv2.LINE_AA, shift=shift)
     image *= 1 - (1 - transmission) * cv2.GaussianBlur(mask, (0, 0), 1.0)
-    out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
-    return out if horizontal else np.ascontiguousarray(out.T)
+    return _frame(image, horizontal)
 
 
 def add_bubbles(
@@ -154,8 +159,7 @@ def add_bubbles(
         cv2.circle(glint, centre, int(round(radius * 8)), 1.0, -1, cv2.LINE_AA, shift=4)
     image *= 1 - 0.6 * ring
     image += 25.0 * glint
-    out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
-    return out if horizontal else np.ascontiguousarray(out.T)
+    return _frame(image, horizontal)
 
 
 def add_outer_layer(
@@ -175,8 +179,7 @@ def add_outer_layer(
     cover += np.clip(np.minimum(top + 1, high + width_px) - np.maximum(top, high), 0, 1)
     cover = gaussian_filter1d(cover, blur_px) if blur_px > 0 else cover
     image *= (1 - (1 - transmission) * cover).astype(np.float32)[:, None]
-    out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
-    return out if horizontal else np.ascontiguousarray(out.T)
+    return _frame(image, horizontal)
 
 
 def defocus(frame: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -402,15 +405,22 @@ def _errors(table: pd.DataFrame, outer_px: np.ndarray, inner_px: np.ndarray) -> 
     }
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process's threads and of its children that have ended."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def _best_rate(run, n_frames: int, repeats: int = 5) -> tuple[float, float]:
-    """(frames per wall-clock second, frames per CPU second of all the process's threads),
-    best of ``repeats`` runs: on a shared machine that is the run least slowed by others."""
+    """(frames per wall-clock second, frames per CPU second of all the process's threads and
+    worker processes), best of ``repeats`` runs: on a shared machine that is the run least
+    slowed by others."""
     wall = cpu = np.inf
     for _ in range(repeats):
-        start, start_cpu = time.perf_counter(), time.process_time()
+        start, start_cpu = time.perf_counter(), _cpu_s()
         run()
         wall = min(wall, time.perf_counter() - start)
-        cpu = min(cpu, time.process_time() - start_cpu)
+        cpu = min(cpu, _cpu_s() - start_cpu)
     return n_frames / wall, n_frames / cpu
 
 
@@ -422,16 +432,23 @@ def bench_speed(n_frames: int) -> pd.DataFrame:
     for axis, stack in (("horizontal", frames), ("vertical", np.ascontiguousarray(frames.mT))):
         wall, cpu = _best_rate(lambda s=stack: track_frames(s), n_frames)
         rows.append((f"track in memory, {axis} vessel, 24 lines", wall, cpu))
-    with tempfile.TemporaryDirectory() as tmp:
-        camera = Path(tmp) / "camera"
-        with VideoWriter(camera, config.fps, config.width_px, config.height_px) as writer:
-            for frame in frames:
-                while writer.write(frame) is None:
-                    time.sleep(0.001)
-        decode = _best_rate(lambda: sum(len(c) for c in read_chunks(camera)), n_frames, 2)
-        rows.append(("decode HuffYUV camera folder (elps.video)", *decode))
-        both = _best_rate(lambda: track_video(camera, progress=False), n_frames, 2)
-        rows.append(("track_video on it (decode + track)", *both))
+    for codec in ("Y800", "HFYU"):
+        with tempfile.TemporaryDirectory() as tmp:
+            camera = Path(tmp) / "camera"
+            size = (config.width_px, config.height_px)
+            # segments of a third of the frames, so that two workers share them
+            with VideoWriter(camera, config.fps, *size, codec, n_frames // 3 + 1) as writer:
+                for frame in frames:
+                    writer.write(frame, wait=True)
+            decode = _best_rate(lambda c=camera: sum(len(x) for x in read_chunks(c)), n_frames, 2)
+            rows.append((f"decode {codec} camera folder (elps.video)", *decode))
+            for workers in (1, 2):
+                both = _best_rate(
+                    lambda c=camera, w=workers: track_video(c, workers=w, progress=False),
+                    n_frames,
+                    2,
+                )
+                rows.append((f"track_video on it, {workers} process(es)", *both))
     tif = shared_data_dir() / "vasotracker_artery" / "artery_every5th.tif"
     if tif.exists():
         decode = _best_rate(lambda: sum(len(c) for c in read_chunks(tif)), 120, 2)

@@ -6,7 +6,8 @@ import argparse
 import logging
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from elps.errors import InputError
 
@@ -15,8 +16,34 @@ def _sigterm_as_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+RT_PRIORITY_RANGE = (1, 99)
+"""SCHED_FIFO priorities on Linux (``elps.acquisition.scheduling.realtime_scheduling``)."""
+
+WATCHDOG_TICKS_RANGE = (1, 255)
+"""The link device's ``watchdog_ticks`` (a u8 in HELLO_ACK; 0 would disable the watchdog)."""
+
+
+def _int_in(low: int, high: int, what: str) -> Callable[[str], int]:
+    """An argparse ``type``: an integer from ``low`` to ``high``, else an error that says
+    what was expected (argparse prefixes the flag)."""
+
+    def parse(text: str) -> int:
+        try:
+            value: int | None = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer {low}..{high} ({what}), got {text!r}"
+            )
+        return value
+
+    return parse
+
+
 def acquire_main(argv: Sequence[str] | None = None) -> int:
-    """``elps-acquire PROTOCOL.yaml [--backend sim] [--out DIR] [--seed N] [--realtime]``."""
+    """``elps-acquire PROTOCOL.yaml [--backend sim] [--out DIR] [--seed N] [--realtime]
+    [--rt-priority N]``."""
     parser = argparse.ArgumentParser(
         prog="elps-acquire",
         description="Run a protocol on the rig (or the simulated rig) and write a run directory.",
@@ -58,14 +85,32 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--realtime", action="store_true", help="pace the simulation to the wall clock"
     )
+    parser.add_argument(
+        "--rt-priority",
+        type=_int_in(*RT_PRIORITY_RANGE, "a SCHED_FIFO priority"),
+        default=None,
+        metavar="N",
+        help="link backend only: run the control loop under SCHED_FIFO at priority N (1..99). "
+        "Needs root, CAP_SYS_NICE or an rtprio limit; without them a warning is logged and the "
+        "run goes on in the normal scheduling class (default: normal class)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     logging.getLogger("elps.acquisition.uno32").setLevel(logging.INFO)  # board status lines
+    from elps.acquisition.protocol import load_protocol, protocol_path
     from elps.acquisition.session import SerialOptions, acquire
 
     try:
+        if args.rt_priority is not None:
+            backend = args.backend or load_protocol(protocol_path(args.protocol)).backend
+            if backend != "link":
+                given = "--backend" if args.backend else "the protocol's backend"
+                parser.error(
+                    "argument --rt-priority: expected the link backend (only it runs its "
+                    f"control loop under SCHED_FIFO), but {given} is {backend}"
+                )
         result = acquire(
             args.protocol,
             args.out,
@@ -78,6 +123,7 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
                 uno32_mode=args.uno32_mode,
                 reset_wait_s=args.reset_wait_s,
                 timeout_s=args.timeout_s,
+                realtime_priority=args.rt_priority,
             ),
         )
     except InputError as exc:
@@ -170,7 +216,10 @@ def process_main(argv: Sequence[str] | None = None) -> int:
 
 def emulate_main(argv: Sequence[str] | None = None) -> int:
     """``elps-emulate uno32|link PROTOCOL.yaml [--seed N] [--realtime] [--fault KIND@TICK[:ARG]]
-    ...``: a device emulator on a pseudo-terminal; prints the port, serves until killed."""
+    [--rt-priority N] [--watchdog-ticks N] ...``: a device emulator on a pseudo-terminal;
+    prints the port, serves until killed."""
+    from elps.acquisition.link import WATCHDOG_TICKS
+
     parser = argparse.ArgumentParser(
         prog="elps-emulate",
         description="Emulate the rig's firmware (uno32 or link) on a pseudo-terminal, backed by "
@@ -189,6 +238,25 @@ def emulate_main(argv: Sequence[str] | None = None) -> int:
         metavar="KIND@TICK[:ARG]",
         help="inject a fault: disconnect, garbage, corrupt, truncate, stall, reset, interlock",
     )
+    parser.add_argument(
+        "--rt-priority",
+        type=_int_in(*RT_PRIORITY_RANGE, "a SCHED_FIFO priority"),
+        default=None,
+        metavar="N",
+        help="serve under SCHED_FIFO at priority N (1..99), nearer a firmware's timer "
+        "interrupt. Needs root, CAP_SYS_NICE or an rtprio limit; without them a warning is "
+        "logged and the emulator serves in the normal scheduling class (default: normal class)",
+    )
+    parser.add_argument(
+        "--watchdog-ticks",
+        type=_int_in(*WATCHDOG_TICKS_RANGE, "ticks without a command"),
+        default=None,
+        metavar="N",
+        help="link only: ticks without a command after which the device's watchdog sets 0 V "
+        f"and releases the valve (1..255; default {WATCHDOG_TICKS}, the protocol's). A host on "
+        "a VM with hypervisor steal may need more; elps-acquire accepts it with a warning "
+        "(see docs/link_protocol.md, 'Running on a VM')",
+    )
     parser.add_argument("--log", default=None, help="write the device log (JSON lines) here")
     parser.add_argument("--header", default=None, help="uno32: C header of the board's gains")
     parser.add_argument(
@@ -201,26 +269,26 @@ def emulate_main(argv: Sequence[str] | None = None) -> int:
         help="uno32: the board's arithmetic, float32 like the PIC32 (default) or float64",
     )
     args = parser.parse_args(argv)
+    if args.watchdog_ticks is not None and args.device != "link":
+        parser.error(
+            "argument --watchdog-ticks: expected device link (the uno32 firmware has no watchdog)"
+        )
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-    from pathlib import Path
-
     import numpy as np
 
     from elps.acquisition.c_header import read_header
     from elps.acquisition.emulator import Fault, LinkEmulator, Uno32Emulator
-    from elps.acquisition.protocol import load_protocol, sample_protocol_path
+    from elps.acquisition.protocol import load_protocol, protocol_path
 
     try:
-        path = Path(args.protocol)
-        if not path.exists() and path.suffix == "" and path.parent == Path():
-            path = sample_protocol_path(path.name)
-        protocol = load_protocol(path)
+        protocol = load_protocol(protocol_path(args.protocol))
         common = {
             "seed": args.seed,
             "faults": [Fault.parse(f) for f in args.fault],
             "realtime": args.realtime,
             "log_path": args.log,
+            "realtime_priority": args.rt_priority,
         }
         if args.device == "uno32":
             gains = read_header(args.header) if args.header else None
@@ -232,7 +300,8 @@ def emulate_main(argv: Sequence[str] | None = None) -> int:
                 **common,
             )
         else:
-            emulator = LinkEmulator(protocol, **common)
+            watchdog_ticks = WATCHDOG_TICKS if args.watchdog_ticks is None else args.watchdog_ticks
+            emulator = LinkEmulator(protocol, watchdog_ticks=watchdog_ticks, **common)
     except InputError as exc:
         print(f"elps-emulate: {exc}", file=sys.stderr)
         return 2
@@ -275,7 +344,6 @@ def design_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-preview", action="store_true", help="skip the simulated preview")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from pathlib import Path
 
     from elps.acquisition.design import (
         design,
@@ -355,7 +423,6 @@ def identify_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None, help="--excite: seed")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from pathlib import Path
 
     from elps.acquisition.identification import excitation_run, identify_record, read_record
 

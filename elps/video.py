@@ -10,10 +10,17 @@ stream, intra-only codecs, so each file is readable by any FFmpeg-based tool:
 ============  ===========================================  ======================================
 codec         what it stores                               error
 ============  ===========================================  ======================================
+``"Y800"``    raw 8-bit gray (``rawvideo``), the default   lossless; fastest to write and read
 ``"HFYU"``    HuffYUV, FFmpeg ``yuv422p`` (limited range)  near-lossless: at most 1 grey level
 ``"FFV1"``    FFV1, native 8-bit gray                      lossless
 ``"MJPG"``    Motion JPEG                                  lossy: ~2 mean, ~15 max grey levels
 ============  ===========================================  ======================================
+
+Size and speed (640x480 simulated frames, whose sensor noise barely compresses; one core):
+Y800 307 kB/frame, ~10 000 frames/s decoded; HuffYUV ~250 kB, ~300-400 frames/s; FFV1
+~150 kB, ~110-180 frames/s. Smoother real bright-field video compresses better with the
+last two. Streams FFmpeg decodes to 8-bit gray (Y800, FFV1) are read without a colour
+conversion (:func:`open_capture`).
 
 Crash behaviour. A segment is closed (FFmpeg writes its index and header counts) when the next
 one is opened, so a killed process loses only the open segment's tail: the frames still in the
@@ -46,8 +53,10 @@ from elps.errors import InputError, RigFault
 
 log = logging.getLogger(__name__)
 
-Codec = Literal["HFYU", "FFV1", "MJPG"]
-CODECS: tuple[str, ...] = ("HFYU", "FFV1", "MJPG")
+Codec = Literal["Y800", "HFYU", "FFV1", "MJPG"]
+CODECS: tuple[str, ...] = ("Y800", "HFYU", "FFV1", "MJPG")
+_GRAY8 = int.from_bytes(b"Y800", "little")
+"""``CAP_PROP_CODEC_PIXEL_FORMAT`` of a stream FFmpeg decodes to 8-bit gray."""
 SEGMENT_PATTERN = "video_{:04d}.avi"
 _SEGMENT_RE = re.compile(r"video_(\d+)\.avi")
 _STOP = object()
@@ -77,7 +86,7 @@ class VideoWriter:
     width, height:
         Frame size in pixels; every frame must be a ``(height, width)`` uint8 array.
     codec:
-        ``"HFYU"`` (default), ``"FFV1"`` or ``"MJPG"``, see the module docstring.
+        ``"Y800"`` (default), ``"HFYU"``, ``"FFV1"`` or ``"MJPG"``, see the module docstring.
     segment_frames:
         Frames per segment file, the most a killed process can lose at once.
     queue_frames:
@@ -90,7 +99,7 @@ class VideoWriter:
         fps: float,
         width: int,
         height: int,
-        codec: Codec = "HFYU",
+        codec: Codec = "Y800",
         segment_frames: int = 1800,
         queue_frames: int = 64,
     ) -> None:
@@ -311,12 +320,37 @@ def _check_range(start: int, stop: int | None) -> None:
         )
 
 
-def _read(segments: list[_Segment], start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+def segment_spans(directory: str | Path) -> list[tuple[int, int]]:
+    """``(start, stop)`` video indices (stop exclusive) of each segment file holding complete
+    frames, in order: units of work that decode independently."""
+    return [(s.first_index, s.first_index + s.n_frames) for s in _segments(directory) if s.n_frames]
+
+
+def open_capture(path: str | Path, decode_threads: int | None = None) -> cv2.VideoCapture:
+    """``cv2.VideoCapture`` of a video file (FFmpeg backend) that hands out 8-bit gray
+    streams as they are decoded, (h, w), with no conversion to BGR and back; other streams
+    come as BGR. ``decode_threads``: FFmpeg's decoding threads (None: its choice)."""
+    params = [] if decode_threads is None else [cv2.CAP_PROP_N_THREADS, decode_threads]
+    capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
+    if capture.isOpened() and int(capture.get(cv2.CAP_PROP_CODEC_PIXEL_FORMAT)) == _GRAY8:
+        capture.set(cv2.CAP_PROP_CONVERT_RGB, 0)
+    return capture
+
+
+def gray(image: np.ndarray) -> np.ndarray:
+    """A decoded frame as (h, w) uint8 gray: as it is, or the first channel of a BGR image
+    (the three are equal for gray content)."""
+    return cv2.extractChannel(image, 0) if image.ndim == 3 else image
+
+
+def _read(
+    segments: list[_Segment], start: int, stop: int, decode_threads: int | None
+) -> Iterator[tuple[int, np.ndarray]]:
     for seg in segments:
         first, last = max(start, seg.first_index), min(stop, seg.first_index + seg.n_frames)
         if first >= last:
             continue
-        capture = cv2.VideoCapture(str(seg.path), cv2.CAP_FFMPEG)
+        capture = open_capture(seg.path, decode_threads)
         try:
             skip = first - seg.first_index
             if skip and not capture.set(cv2.CAP_PROP_POS_FRAMES, skip):
@@ -327,23 +361,28 @@ def _read(segments: list[_Segment], start: int, stop: int) -> Iterator[tuple[int
                 if not ok:
                     log.warning("%s: frame %d does not decode; stopping there", seg.path, index)
                     return
-                yield index, cv2.extractChannel(image, 0) if image.ndim == 3 else image
+                yield index, gray(image)
         finally:
             capture.release()
 
 
 def read_frames(
-    directory: str | Path, start: int = 0, stop: int | None = None
+    directory: str | Path,
+    start: int = 0,
+    stop: int | None = None,
+    *,
+    decode_threads: int | None = None,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """Iterate ``(video index, (height, width) uint8 frame)`` for indices in ``[start, stop)``.
 
     ``stop=None`` reads to the last complete frame on disk. Decoding stops early (with a logged
-    warning) at a frame that does not decode.
+    warning) at a frame that does not decode. ``decode_threads``: FFmpeg's decoding threads
+    (None: FFmpeg's choice, one per CPU; 1 where several readers run side by side).
     """
     _check_range(start, stop)
     segments = _segments(directory)
     total = sum(s.n_frames for s in segments)
-    return _read(segments, start, total if stop is None else min(stop, total))
+    return _read(segments, start, total if stop is None else min(stop, total), decode_threads)
 
 
 def load_frames(directory: str | Path, start: int = 0, stop: int | None = None) -> np.ndarray:
@@ -358,7 +397,7 @@ def load_frames(directory: str | Path, start: int = 0, stop: int | None = None) 
     height, width = next(((s.height, s.width) for s in segments if s.width), (0, 0))
     frames = np.empty((max(stop - start, 0), height, width), np.uint8)
     n = 0
-    for index, image in _read(segments, start, stop):
+    for index, image in _read(segments, start, stop, None):
         frames[index - start] = image
         n += 1
     return frames[:n]

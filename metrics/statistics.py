@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -124,6 +124,23 @@ def _has_ties(x: np.ndarray) -> bool:
     return np.unique(x).size < x.size
 
 
+def _t_fields(x: np.ndarray, y: np.ndarray, res: Any, confidence: float) -> dict[str, float]:
+    """The fields both tests report alike: each group's mean and SEM, and the t-test's
+    statistic, p and ``confidence`` interval (``res`` from scipy.stats.ttest_rel / _ind)."""
+    ci = res.confidence_interval(confidence_level=confidence)
+    return dict(
+        mean_a=float(x.mean()),
+        sem_a=_sem(x),
+        mean_b=float(y.mean()),
+        sem_b=_sem(y),
+        ci_low=float(ci.low),
+        ci_high=float(ci.high),
+        confidence=confidence,
+        t=float(res.statistic),
+        p=float(res.pvalue),
+    )
+
+
 def paired_test(
     a: Sequence[float] | np.ndarray,
     b: Sequence[float] | np.ndarray,
@@ -152,7 +169,6 @@ def paired_test(
         raise InputError(f"a, b: a paired test needs at least 2 complete pairs, got {n}")
     diff = x - y
     res = stats.ttest_rel(x, y, alternative=alternative)
-    ci = res.confidence_interval(confidence_level=confidence)
     sd = float(np.std(diff, ddof=1))
     dz = float(diff.mean() / sd) if sd > 0 else math.nan
     nonzero = diff[diff != 0]
@@ -170,24 +186,16 @@ def paired_test(
         w_stat, w_p = float(w.statistic), float(w.pvalue)
     return PairedTest(
         n=n,
-        mean_a=float(x.mean()),
-        sem_a=_sem(x),
-        mean_b=float(y.mean()),
-        sem_b=_sem(y),
         mean_difference=float(diff.mean()),
         sem_difference=_sem(diff),
-        ci_low=float(ci.low),
-        ci_high=float(ci.high),
-        confidence=confidence,
-        t=float(res.statistic),
         df=int(res.df),
-        p=float(res.pvalue),
         cohen_dz=dz,
         hedges_gz=dz * hedges_correction(n - 1),
         wilcoxon_statistic=w_stat,
         wilcoxon_p=w_p,
         wilcoxon_method=method,
         alternative=alternative,
+        **_t_fields(x, y, res, confidence),
     )
 
 
@@ -211,7 +219,6 @@ def unpaired_test(
             f"{y.size}"
         )
     res = stats.ttest_ind(x, y, equal_var=False, alternative=alternative)
-    ci = res.confidence_interval(confidence_level=confidence)
     df_pooled = x.size + y.size - 2
     pooled = math.sqrt(
         ((x.size - 1) * np.var(x, ddof=1) + (y.size - 1) * np.var(y, ddof=1)) / df_pooled
@@ -223,24 +230,16 @@ def unpaired_test(
     return UnpairedTest(
         n_a=x.size,
         n_b=y.size,
-        mean_a=float(x.mean()),
-        sem_a=_sem(x),
-        mean_b=float(y.mean()),
-        sem_b=_sem(y),
         mean_difference=float(x.mean() - y.mean()),
         sem_difference=math.sqrt(_sem(x) ** 2 + _sem(y) ** 2),
-        ci_low=float(ci.low),
-        ci_high=float(ci.high),
-        confidence=confidence,
-        t=float(res.statistic),
         df=float(res.df),
-        p=float(res.pvalue),
         cohen_d=d,
         hedges_g=d * hedges_correction(df_pooled),
         mannwhitney_u=float(u.statistic),
         mannwhitney_p=float(u.pvalue),
         mannwhitney_method=method,
         alternative=alternative,
+        **_t_fields(x, y, res, confidence),
     )
 
 

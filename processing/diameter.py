@@ -48,7 +48,11 @@ convention of :func:`elps.acquisition.camera.edge_positions_px`.
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -788,7 +792,7 @@ def _batches(frames: Iterable[np.ndarray], chunk_frames: int) -> Iterator[np.nda
 
 
 def _capture_frames(path: Path) -> Iterator[np.ndarray]:
-    capture = cv2.VideoCapture(str(path))
+    capture = video.open_capture(path)
     if not capture.isOpened():
         raise InputError(f"{path}: cannot be opened as a video (cv2.VideoCapture)")
     try:
@@ -854,6 +858,81 @@ def read_chunks(source: str | Path, chunk_frames: int = 256) -> Iterator[np.ndar
         yield from _batches(_capture_frames(path), chunk_frames)
 
 
+def _track_span(
+    directory: Path, start: int, stop: int, geometry: ScanGeometry, settings: TrackerSettings
+) -> pd.DataFrame:
+    """Per-frame values (pixels, before the temporal step) of video indices [start, stop) of a
+    camera folder: one worker's share of :func:`track_video`. Fewer rows than frames when a
+    frame does not decode (reading stops there)."""
+    frames = (f for _, f in video.read_frames(directory, start, stop, decode_threads=1))
+    tables = [_measure(c, geometry, settings).per_frame for c in _batches(frames, _CHUNK_FRAMES)]
+    return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
+
+
+def _worker_count(workers: int | None, n_spans: int) -> int:
+    if workers is None:
+        if multiprocessing.current_process().daemon:
+            return 1  # a daemonic process (a Dask worker, a pool's child) may not start others
+        if "fork" not in multiprocessing.get_all_start_methods():
+            return 1
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    elif not (isinstance(workers, int | np.integer) and workers >= 1):
+        raise InputError(f"workers: expected an integer >= 1 or None, got {workers!r}")
+    return max(1, min(int(workers), n_spans))
+
+
+def _track_spans(
+    directory: Path,
+    spans: list[tuple[int, int]],
+    geometry: ScanGeometry,
+    settings: TrackerSettings,
+    workers: int,
+    bar: tqdm,
+) -> list[pd.DataFrame] | None:
+    """:func:`_track_span` of every span in ``workers`` forked processes (fork: nothing of the
+    caller's script is run again, unlike spawn); None when the pool cannot run."""
+    results: dict[int, pd.DataFrame] = {}
+    try:
+        context = multiprocessing.get_context("fork")
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            futures = {
+                pool.submit(_track_span, directory, a, b, geometry, settings): a for a, b in spans
+            }
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                bar.update(len(results[futures[future]]))
+    except (BrokenProcessPool, OSError) as error:
+        log.warning("%s: parallel tracking failed (%s); tracking in this process", directory, error)
+        return None
+    return [results[a] for a, _ in spans]
+
+
+def _track_folder(
+    directory: Path,
+    um_per_px: float,
+    axis: Axis | Literal["auto"],
+    roi: tuple[int, int, int, int] | None,
+    n_lines: int,
+    settings: TrackerSettings,
+    workers: int,
+    bar: tqdm,
+) -> pd.DataFrame | None:
+    """A camera folder tracked segment by segment in parallel; None to fall back to one
+    process. Frames after one that does not decode are dropped, as in one process."""
+    um_per_px = _check_scale(um_per_px)
+    spans = video.segment_spans(directory)
+    geometry = _geometry(video.load_frames(directory, 0, 1)[0], axis, roi, n_lines, settings)
+    tables = _track_spans(directory, spans, geometry, settings, workers, bar)
+    if tables is None:
+        return None
+    kept = []
+    for (a, b), table in zip(spans, tables, strict=True):
+        kept.append(table)
+        if len(table) < b - a:
+            break
+    return _finish(pd.concat(kept, ignore_index=True), um_per_px, settings)
+
+
 def track_video(
     source: str | Path,
     um_per_px: float = 1.0,
@@ -863,17 +942,29 @@ def track_video(
     settings: TrackerSettings = _DEFAULT,
     *,
     chunk_frames: int = 256,
+    workers: int | None = None,
     progress: bool | None = None,
 ) -> pd.DataFrame:
     """:func:`track_frames` on a video file, a multi-page TIFF or a run's camera/ folder of
     segments, decoded and tracked ``chunk_frames`` frames at a time so that memory stays
-    bounded. ``progress``: show a tqdm bar (None: only when there is more than one chunk).
-    Returns the table of :func:`track_frames`, frames numbered from 0 in video order."""
+    bounded. ``workers``: processes that decode and track a camera folder's segments side by
+    side (None: one per CPU where processes can be forked, else 1; the result is the same
+    table as with 1). ``progress``: show a tqdm bar (None: only when there is more than one
+    chunk). Returns the table of :func:`track_frames`, frames numbered from 0 in video order."""
     total = frame_count(source)
-    if total == 0 and Path(source).is_dir():
+    folder = Path(source).is_dir()
+    if total == 0 and folder:
         raise InputError(f"{source}: holds no readable frame (expected video_0000.avi, ...)")
+    n_workers = _worker_count(workers, len(video.segment_spans(source)) if folder else 1)
     show = total > chunk_frames if progress is None else progress
     with tqdm(total=total or None, unit="frame", disable=not show, desc=Path(source).name) as bar:
+        if n_workers > 1:
+            tracked = _track_folder(
+                Path(source), um_per_px, axis, roi, n_lines, settings, n_workers, bar
+            )
+            if tracked is not None:
+                return tracked
+            bar.reset()
 
         def counted() -> Iterator[np.ndarray]:
             for chunk in read_chunks(source, chunk_frames):

@@ -97,8 +97,17 @@ class FitResult:
 
 
 def _prepare(
-    x: np.ndarray, y: np.ndarray, exclude: Sequence[int], labels: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple, tuple]:
+    x: np.ndarray,
+    y: np.ndarray,
+    exclude: Sequence[int],
+    confidence: float,
+    x_name: str,
+    y_name: str,
+    labels: np.ndarray | None,
+    selection: str,
+) -> tuple[np.ndarray, np.ndarray, dict[str, object]]:
+    """The finite points not excluded by choice (x, y), and the :class:`FitResult` fields
+    that describe the fit's data: names, confidence, selection, n, used, excluded, dropped."""
     xa, ya = np.asarray(x, float), np.asarray(y, float)
     if xa.shape != ya.shape or xa.ndim != 1:
         raise InputError(f"x, y: expected two (n,) arrays of one shape, got {xa.shape}, {ya.shape}")
@@ -106,13 +115,17 @@ def _prepare(
     chosen = np.isin(labels, np.asarray(list(exclude), dtype=labels.dtype))
     finite = np.isfinite(xa) & np.isfinite(ya)
     use = finite & ~chosen
-    return (
-        xa[use],
-        ya[use],
-        labels[use],
-        tuple(int(i) for i in labels[chosen]),
-        tuple(int(i) for i in labels[~finite & ~chosen]),
+    common = dict(
+        y=y_name,
+        x=x_name,
+        confidence=confidence,
+        n=int(use.sum()),
+        used=tuple(int(i) for i in labels[use]),
+        excluded=tuple(int(i) for i in labels[chosen]),
+        dropped=tuple(int(i) for i in labels[~finite & ~chosen]),
+        selection=selection,
     )
+    return xa[use], ya[use], common
 
 
 def _scores(y: np.ndarray, fitted: np.ndarray, p: int) -> tuple[float, float, float, float]:
@@ -144,6 +157,34 @@ def _failed(model: str, names: tuple[str, ...], message: str, **common) -> FitRe
     )
 
 
+def _fitted(
+    model: str,
+    params: dict[str, float],
+    stderr: dict[str, float],
+    y_used: np.ndarray,
+    y_fitted: np.ndarray,
+    message: str = "",
+    **common,
+) -> FitResult:
+    """A fit of ``params`` (with ``stderr``) whose curve is ``y_fitted`` at the points used,
+    ``y_used``: Student-t CIs on n - len(params) degrees of freedom, R², AIC, AICc, RMSE."""
+    q = float(student_t.ppf(0.5 + common["confidence"] / 2, y_used.size - len(params)))
+    r2, aic, aicc, rmse = _scores(y_used, y_fitted, len(params))
+    return FitResult(
+        model=model,
+        params=params,
+        stderr=stderr,
+        ci_low={k: params[k] - q * stderr[k] for k in params},
+        ci_high={k: params[k] + q * stderr[k] for k in params},
+        r2=r2,
+        aic=aic,
+        aicc=aicc,
+        rmse=rmse,
+        message=message,
+        **common,
+    )
+
+
 def fit_linear(
     x: np.ndarray,
     y: np.ndarray,
@@ -157,37 +198,14 @@ def fit_linear(
 ) -> FitResult:
     """Straight line ``y = intercept + slope x`` through the finite points not in ``exclude``
     (positions, or ``labels`` when given). Needs at least 3 points."""
-    xs, ys, used, excluded, dropped = _prepare(x, y, exclude, labels)
-    common = dict(
-        y=y_name,
-        x=x_name,
-        confidence=confidence,
-        n=int(xs.size),
-        used=tuple(map(int, used)),
-        excluded=excluded,
-        dropped=dropped,
-        selection=selection,
-    )
+    xs, ys, common = _prepare(x, y, exclude, confidence, x_name, y_name, labels, selection)
     names = ("intercept", "slope")
     if xs.size < 3 or np.ptp(xs) == 0:
         return _failed("linear", names, "need at least 3 points at 2 or more x values", **common)
     res = linregress(xs, ys)
     params = {"intercept": float(res.intercept), "slope": float(res.slope)}
     stderr = {"intercept": float(res.intercept_stderr), "slope": float(res.stderr)}
-    q = float(student_t.ppf(0.5 + confidence / 2, xs.size - 2))
-    r2, aic, aicc, rmse = _scores(ys, res.intercept + res.slope * xs, 2)
-    return FitResult(
-        model="linear",
-        params=params,
-        stderr=stderr,
-        ci_low={k: params[k] - q * stderr[k] for k in names},
-        ci_high={k: params[k] + q * stderr[k] for k in names},
-        r2=r2,
-        aic=aic,
-        aicc=aicc,
-        rmse=rmse,
-        **common,
-    )
+    return _fitted("linear", params, stderr, ys, res.intercept + res.slope * xs, **common)
 
 
 def _exp_design(u: np.ndarray, rate: float, offset: bool) -> np.ndarray:
@@ -210,20 +228,9 @@ def fit_exponential(
     """``y = offset + amplitude exp(rate (x - x0))`` (``offset=False``: without ``offset``)
     through the finite points not in ``exclude``; ``x0`` = the smallest x used. Needs one
     point more than it has parameters."""
-    xs, ys, used, excluded, dropped = _prepare(x, y, exclude, labels)
+    xs, ys, common = _prepare(x, y, exclude, confidence, x_name, y_name, labels, selection)
     names = ("offset", "amplitude", "rate") if offset else ("amplitude", "rate")
-    x0 = float(xs.min()) if xs.size else 0.0
-    common = dict(
-        y=y_name,
-        x=x_name,
-        confidence=confidence,
-        n=int(xs.size),
-        x0=x0,
-        used=tuple(map(int, used)),
-        excluded=excluded,
-        dropped=dropped,
-        selection=selection,
-    )
+    x0 = common["x0"] = float(xs.min()) if xs.size else 0.0
     if xs.size < len(names) + 1 or np.ptp(xs) == 0:
         return _failed(
             "exponential",
@@ -257,21 +264,7 @@ def fit_exponential(
     params = dict(zip(names, map(float, popt), strict=True))
     err = np.sqrt(np.diag(pcov)) if np.all(np.isfinite(pcov)) else np.full(len(names), np.nan)
     stderr = dict(zip(names, map(float, err), strict=True))
-    q = float(student_t.ppf(0.5 + confidence / 2, xs.size - len(names)))
-    r2, aic, aicc, rmse = _scores(ys, curve(u, *popt), len(names))
-    return FitResult(
-        model="exponential",
-        params=params,
-        stderr=stderr,
-        ci_low={k: params[k] - q * stderr[k] for k in names},
-        ci_high={k: params[k] + q * stderr[k] for k in names},
-        r2=r2,
-        aic=aic,
-        aicc=aicc,
-        rmse=rmse,
-        message=message,
-        **common,
-    )
+    return _fitted("exponential", params, stderr, ys, curve(u, *popt), message, **common)
 
 
 def fit_windows(

@@ -1,7 +1,11 @@
-"""Shared test helpers: small protocols written to temporary files."""
+"""Shared test helpers: small protocols written to temporary files, and real-time
+acquisitions started in a subprocess."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -30,3 +34,45 @@ def small_protocol(*stages: dict, camera: bool = False, **top) -> dict:
     }
     data.update(top)
     return data
+
+
+@pytest.fixture
+def start_realtime_run():
+    """A function (protocol path, run dir) -> (process, t_first_s) that starts elps-acquire
+    paced to the wall clock in a subprocess (stdout, stderr piped) and returns it once its
+    first records are on disk, with the monotonic time (s) at which they were seen. A process
+    still running when the test ends is killed."""
+    started: list[subprocess.Popen] = []
+
+    def start(path: Path, run_dir: Path) -> tuple[subprocess.Popen, float]:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "elps.cli",
+                "acquire",
+                str(path),
+                "--out",
+                str(run_dir),
+                "--realtime",
+                "--quiet",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        started.append(proc)
+        deadline = time.monotonic() + 60
+        control = run_dir / "control.bin"
+        while not control.exists() or control.stat().st_size < 8:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        return proc, time.monotonic()
+
+    yield start
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -91,34 +89,9 @@ def test_open_run_has_streams_units_truth_and_frames(write_protocol, tmp_path):
     assert (run.run_dir / "protocol.yaml").read_text() == path.read_text()
 
 
-def start_realtime_run(path: Path, run_dir: Path) -> tuple[subprocess.Popen, float]:
-    """Start elps-acquire paced to the wall clock; return it once its first records are on
-    disk, with the monotonic time at which they were seen."""
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "elps.cli",
-            "acquire",
-            str(path),
-            "--out",
-            str(run_dir),
-            "--realtime",
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    deadline = time.monotonic() + 60
-    control = run_dir / "control.bin"
-    while not control.exists() or control.stat().st_size < 8:
-        assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    return proc, time.monotonic()
-
-
-def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(write_protocol, tmp_path):
+def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(
+    write_protocol, start_realtime_run, tmp_path
+):
     path = write_protocol(
         small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}, camera=True)
     )
@@ -136,7 +109,9 @@ def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(write_pro
     assert "true_dP" in ds
 
 
-def test_sigterm_aborts_with_a_reason_and_a_safe_state(write_protocol, tmp_path):
+def test_sigterm_aborts_with_a_reason_and_a_safe_state(
+    write_protocol, start_realtime_run, tmp_path
+):
     path = write_protocol(small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}))
     run_dir = tmp_path / "run"
     proc, _ = start_realtime_run(path, run_dir)

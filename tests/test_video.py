@@ -22,10 +22,12 @@ from elps.video import (
     load_frames,
     read_frames,
     segment_path,
+    segment_spans,
 )
 
-# max |decoded - written| grey levels: HuffYUV stores limited-range yuv422p, FFV1 is lossless
-MAX_ERROR = {"HFYU": 1, "FFV1": 0, "MJPG": 40}
+# max |decoded - written| grey levels: HuffYUV stores limited-range yuv422p, Y800 and FFV1
+# are lossless
+MAX_ERROR = {"Y800": 0, "HFYU": 1, "FFV1": 0, "MJPG": 40}
 H, W = 120, 160
 
 
@@ -67,8 +69,11 @@ def test_segments_decode_with_opencv_as_plain_avi(tmp_path, codec):
     assert capture.get(cv2.CAP_PROP_FRAME_COUNT) == 5
     assert capture.get(cv2.CAP_PROP_FRAME_WIDTH) == W
     assert capture.get(cv2.CAP_PROP_FRAME_HEIGHT) == H
-    fourcc = int(capture.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").decode()
-    assert fourcc.upper() == codec
+    # rawvideo has no codec tag in FFmpeg's view, only its pixel format
+    tag = cv2.CAP_PROP_CODEC_PIXEL_FORMAT if codec == "Y800" else cv2.CAP_PROP_FOURCC
+    assert int(capture.get(tag)).to_bytes(4, "little").decode().upper() == codec
+    ok, image = capture.read()
+    assert ok and np.abs(image[..., 0].astype(int) - frames[0]).max() <= MAX_ERROR[codec]
     capture.release()
 
 
@@ -90,6 +95,9 @@ def test_segment_boundaries_and_ranges(tmp_path):
         np.testing.assert_array_equal(load_frames(tmp_path, start, start + 1)[0], frames[start])
     assert load_frames(tmp_path, 18, 99).shape == (2, H, W)
     assert load_frames(tmp_path, 25).shape == (0, H, W)
+    assert segment_spans(tmp_path) == [(0, 7), (7, 14), (14, 20)]
+    one_thread = list(read_frames(tmp_path, 3, 12, decode_threads=1))
+    np.testing.assert_array_equal(np.array([f for _, f in one_thread]), frames[3:12])
 
 
 def test_full_queue_drops_frames_without_blocking_and_counts_them(tmp_path):
@@ -114,7 +122,7 @@ def _complete_frames_by_index(path: Path, size: int) -> int:
     return sum(movi + offset + 8 + chunk <= size for _, _, offset, chunk in entries)
 
 
-@pytest.mark.parametrize("codec", ["HFYU", "MJPG"])
+@pytest.mark.parametrize("codec", ["Y800", "HFYU", "MJPG"])
 def test_truncated_segment_yields_only_its_complete_frames(tmp_path, codec):
     frames = _frames(10)
     _write(tmp_path / "full", frames, codec=codec)
@@ -140,7 +148,7 @@ _CHILD = textwrap.dedent(
     from elps.video import VideoWriter
     frames = np.load(sys.argv[2])
     writer = VideoWriter(sys.argv[1], 30.0, frames.shape[2], frames.shape[1],
-                         codec="HFYU", segment_frames=20)
+                         codec=sys.argv[3], segment_frames=20)
     for frame in frames:
         assert writer.write(frame) is not None
     while writer.frames_encoded < len(frames):
@@ -151,14 +159,15 @@ _CHILD = textwrap.dedent(
 )
 
 
-def test_killed_writer_leaves_closed_segments_readable(tmp_path):
-    # random 160x120 frames are ~27 kB in HuffYUV: the open segment's 15 frames straddle
-    # FFmpeg's 256 KiB output buffer, so the file on disk ends inside a frame
+@pytest.mark.parametrize("codec", ["Y800", "HFYU"])
+def test_killed_writer_leaves_closed_segments_readable(tmp_path, codec):
+    # random 160x120 frames are ~27 kB in HuffYUV, 19 kB raw: the open segment's 15 frames
+    # straddle FFmpeg's 256 KiB output buffer, so the file on disk ends inside a frame
     frames = np.random.default_rng(7).integers(0, 256, (55, H, W), dtype=np.uint8)
     np.save(tmp_path / "frames.npy", frames)
     camera = tmp_path / "camera"
     child = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, str(camera), str(tmp_path / "frames.npy")],
+        [sys.executable, "-c", _CHILD, str(camera), str(tmp_path / "frames.npy"), codec],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -172,7 +181,7 @@ def test_killed_writer_leaves_closed_segments_readable(tmp_path):
     assert 40 <= n < 55  # two closed segments; part of the open one
     decoded = load_frames(camera)
     assert len(decoded) == n
-    assert np.abs(decoded.astype(int) - frames[:n]).max() <= MAX_ERROR["HFYU"]
+    assert np.abs(decoded.astype(int) - frames[:n]).max() <= MAX_ERROR[codec]
     assert cv2.VideoCapture(str(segment_path(camera, 1))).get(cv2.CAP_PROP_FRAME_COUNT) == 20
 
 

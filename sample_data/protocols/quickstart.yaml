@@ -3,7 +3,7 @@
 name: quickstart
 description: A short demo with a little of each waveform kind (40 s).
 seed: 1
-# A quarter-size camera keeps the demo's video near 70 MB (640x480 is the default).
+# A quarter-size camera keeps the demo's video near 90 MB (640x480 is the default).
 camera: {width_px: 320, height_px: 240, um_per_px: 4.0}
 stages:
   - name: constant

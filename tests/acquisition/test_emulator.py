@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -34,6 +35,13 @@ PRINT_QUANTUM = 0.0005  # the firmware prints %.3f
 EXACT = ("tick", "stage", "dP_ref", "Pavg_ref", "x1", "x2", "valve", "flags", "t_device_s")
 FLOAT = ("dP", "Pavg", "dP_hat", "Pavg_hat", "u1", "u2", "p1", "p2")
 PRINTED = ("dP_ref", "Pavg_ref", "dP", "Pavg", "u1", "u2", "x1", "x2", "p1", "p2")
+REPLY_TIMEOUT_S = 2.0
+"""Longest wait for a reply that must come (a sample, a HELLO_ACK): generous, so that a
+loaded machine is slow, not failing; a reply that never comes still fails the test."""
+SILENT_TICK_S = 0.1
+"""Lockstep: how long the device waits for a command before it ticks without one. The
+watchdog tests' silences last this per tick (so it stays short) and their answers must
+beat it."""
 
 
 def fig4(write_protocol, stage_s: float | None) -> object:
@@ -70,7 +78,7 @@ def run_over(kind: str, path, out, *emulator_args: str) -> object:
     emulator = EmulatorProcess(kind, str(path), *emulator_args)
     try:
         argv = [str(path), "--backend", kind, "--port", emulator.port, "--out", str(out)]
-        argv += ["--quiet", "--reset-wait-s", "0.5"]
+        argv += ["--quiet", "--reset-wait-s", "0.5", "--timeout-s", str(REPLY_TIMEOUT_S)]
         assert acquire_main(argv) == 0
     finally:
         emulator.close()
@@ -129,7 +137,9 @@ def test_host_control_through_mode_i_tracks_like_the_delayed_sim(write_protocol,
     )
     emulator = Uno32Emulator(load_protocol(path), start_delay_s=0)
     emulator.start()
-    opts = SerialOptions(port=emulator.port, uno32_mode="i", reset_wait_s=0.3)
+    opts = SerialOptions(
+        port=emulator.port, uno32_mode="i", reset_wait_s=0.3, timeout_s=REPLY_TIMEOUT_S
+    )
     run = acquire(path, tmp_path / "i", backend="uno32", serial_options=opts, progress=False)
     emulator.stop()
     assert run.outcome.status == "completed"
@@ -142,53 +152,38 @@ def test_host_control_through_mode_i_tracks_like_the_delayed_sim(write_protocol,
     assert abs(float(board.dP[-160:].mean()) - 1.0) < 0.05
 
 
-def _link_session(emulator: LinkEmulator):
+@contextmanager
+def link_session(emulator: LinkEmulator):
+    """Serve ``emulator`` in a thread, open its port, shake hands and START; yields the port,
+    ``receive(kind)`` (the next message of that kind, within ``REPLY_TIMEOUT_S``) and the
+    HELLO_ACK. On exit the port closes and the emulator stops."""
     import serial
 
-    port = serial.Serial(emulator.port, 921600, timeout=0.5)
+    thread = emulator.start()
+    port = serial.Serial(emulator.port, 921600, timeout=0.1)
     reader = FrameReader()
     queue: list = []
 
     def receive(kind):
+        deadline = time.monotonic() + REPLY_TIMEOUT_S
         while True:
             while queue:
                 msg = parse_message(decode_frame(queue.pop(0)))
                 if isinstance(msg, kind):
                     return msg
+            assert time.monotonic() < deadline, f"no {kind.__name__} in {REPLY_TIMEOUT_S} s"
             queue.extend(reader.feed(port.read(max(1, port.in_waiting))))
 
-    return port, receive
-
-
-def test_device_watchdog_and_missed_command_bits():
-    """The host answers samples 0..3, then goes silent. Command 3 takes effect at tick 4;
-    sample 5 says 'command missed' (command 3 still applied); at the second tick without a
-    command (6) the device sets 0 V, releases the valve and says so."""
-    emulator = LinkEmulator(_idle_protocol(), lockstep_timeout_s=0.05)
-    emulator.start()
-    port, receive = _link_session(emulator)
     try:
         port.write(Hello().frame())
-        assert receive(HelloAck).watchdog_ticks == 2
+        ack = receive(HelloAck)
         port.write(Start().frame())
-        for k in range(4):
-            sample = receive(Sample)
-            assert sample.seq == k and sample.status == 0
-            port.write(Command(k, 1000, -1000, 1).frame())
-        assert receive(Sample).status == 0 and emulator.log[-1]["kind"] == "start"
-        sample = receive(Sample)
-        assert (sample.seq, sample.status, sample.valve) == (5, STATUS_CMD_MISSED, 1)
-        sample = receive(Sample)
-        assert sample.seq == 6 and sample.status & STATUS_WATCHDOG and sample.valve == 0
-        safe = [e for e in emulator.log if e["kind"] == "safe"]
-        assert safe[0]["tick"] == 6 and "watchdog" in safe[0]["message"]
-        assert safe[0]["before_V"] == pytest.approx([1000 * 10 / 32768, -1000 * 10 / 32768])
-        port.write(Command(6, 1000, 1000, 0).frame())
-        assert receive(Sample).status & STATUS_WATCHDOG  # latched until the next START
+        yield port, receive, ack
     finally:
         port.close()
         emulator.stop()
-    time.sleep(0.1)
+        thread.join(REPLY_TIMEOUT_S)
+    assert not thread.is_alive(), "the emulator did not stop"
 
 
 def _idle_protocol():
@@ -196,17 +191,41 @@ def _idle_protocol():
     return elps.acquisition.protocol.parse_protocol(yaml.safe_dump(data))
 
 
+@pytest.mark.parametrize("watchdog_ticks", [2, 3])
+def test_device_watchdog_and_missed_command_bits(watchdog_ticks):
+    """The host answers samples 0..3, then goes silent. Command 3 takes effect at tick 4;
+    samples 5.. say 'command missed' (command 3 still applied); at the ``watchdog_ticks``-th
+    tick without a command (the protocol's 2: tick 6) the device sets 0 V, releases the
+    valve and says so. HELLO_ACK reports the count."""
+    emulator = LinkEmulator(
+        _idle_protocol(), lockstep_timeout_s=SILENT_TICK_S, watchdog_ticks=watchdog_ticks
+    )
+    trip = 4 + watchdog_ticks
+    with link_session(emulator) as (port, receive, ack):
+        assert ack.watchdog_ticks == watchdog_ticks
+        for k in range(4):
+            sample = receive(Sample)
+            assert sample.seq == k and sample.status == 0
+            port.write(Command(k, 1000, -1000, 1).frame())
+        assert receive(Sample).status == 0 and emulator.log[-1]["kind"] == "start"
+        for k in range(5, trip):
+            sample = receive(Sample)
+            assert (sample.seq, sample.status, sample.valve) == (k, STATUS_CMD_MISSED, 1)
+        sample = receive(Sample)
+        assert sample.seq == trip and sample.status & STATUS_WATCHDOG and sample.valve == 0
+        safe = [e for e in emulator.log if e["kind"] == "safe"]
+        assert safe[0]["tick"] == trip and "watchdog" in safe[0]["message"]
+        assert safe[0]["before_V"] == pytest.approx([1000 * 10 / 32768, -1000 * 10 / 32768])
+        port.write(Command(trip, 1000, 1000, 0).frame())
+        assert receive(Sample).status & STATUS_WATCHDOG  # latched until the next START
+
+
 def test_watchdog_is_armed_by_the_first_command_not_by_start():
     """No command for samples 0..4: 0 V held, nothing flagged, no watchdog. The first command
     (answering sample 4) acts at tick 5 and arms the watchdog: silence then trips it at the
     second tick without a command (7)."""
-    emulator = LinkEmulator(_idle_protocol(), lockstep_timeout_s=0.1)
-    emulator.start()
-    port, receive = _link_session(emulator)
-    try:
-        port.write(Hello().frame())
-        receive(HelloAck)
-        port.write(Start().frame())
+    emulator = LinkEmulator(_idle_protocol(), lockstep_timeout_s=SILENT_TICK_S)
+    with link_session(emulator) as (port, receive, _):
         for k in range(5):
             sample = receive(Sample)
             assert (sample.seq, sample.status, sample.valve) == (k, 0, 0)
@@ -219,10 +238,6 @@ def test_watchdog_is_armed_by_the_first_command_not_by_start():
         assert sample.seq == 7 and sample.status & STATUS_WATCHDOG and sample.valve == 0
         safe = [e for e in emulator.log if e["kind"] == "safe"]
         assert safe[0]["tick"] == 7 and "watchdog" in safe[0]["message"]
-    finally:
-        port.close()
-        emulator.stop()
-    time.sleep(0.1)
 
 
 def test_tick_timing_rule():
@@ -246,25 +261,16 @@ def test_a_late_realtime_tick_is_flagged_and_not_followed_by_a_burst():
         return step(drive, valve)
 
     emulator.sim.step = slow_step
-    emulator.start()
-    port, receive = _link_session(emulator)
-    try:
-        port.write(Hello().frame())
-        receive(HelloAck)
-        port.write(Start().frame())
-        status = []
+    status = []
+    with link_session(emulator) as (port, receive, _):
         for k in range(30):
             sample = receive(Sample)
             assert sample.seq == k
             status.append(sample.status)
             port.write(Command(k, 0, 0, 0).frame())
-    finally:
-        port.close()
-        emulator.stop()
     assert status[22] & STATUS_OVERRUN
     late = [e["message"] for e in emulator.log if e["kind"] == "overrun" and e["tick"] == 21]
     assert len(late) == 1 and float(late[0].split()[4]) >= 30 - 1000 / 160, late  # ms
-    time.sleep(0.1)
 
 
 @pytest.mark.slow

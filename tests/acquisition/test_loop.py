@@ -10,9 +10,10 @@ import yaml
 from conftest import small_protocol
 
 import elps
-from elps.acquisition.config import SafetyConfig
+from elps.acquisition.config import RigConfig, SafetyConfig
 from elps.acquisition.loop import FLAG_INTERLOCK, check_interlocks
 from elps.acquisition.protocol import sample_protocol_path
+from elps.acquisition.rig import leak_travel_mm
 from elps.acquisition.session import acquire
 from elps.acquisition.valve import ValveLogic
 
@@ -69,6 +70,37 @@ def test_valve_rule_needs_a_zero_crossing_before_toggling_again():
     v.update(0.0, 0.0)
     v.update(15.1, 0.0)
     np.testing.assert_array_equal(v.drive_voltages(np.array([1.0, 2.0])), [2.0, 1.0])
+
+
+def test_leak_travel_predicts_the_plunger_drift_at_a_held_pressure(write_protocol, tmp_path):
+    # a leaky rig, a still vessel: x1 + x2 drifts by the leaked volume over the plunger area
+    data = small_protocol(
+        {"name": "hold", "duration_s": 20, "dP": 0, "Pavg": 3},
+        rig={"leak_resistance_Pa_s_per_m3": 7e12},
+        vessel={"contraction_fraction": 0.0},
+    )
+    run = acquire(write_protocol(data), tmp_path / "run", progress=False)
+    ds = elps.open_run(run.run_dir)
+    a, b = np.searchsorted(ds.time.values, [5.0, 19.9])
+    drift_mm = float((ds.x1 + ds.x2)[b] - (ds.x1 + ds.x2)[a])
+    rig = RigConfig(leak_resistance_Pa_s_per_m3=7e12)
+    predicted_mm = leak_travel_mm(rig, ds.Pavg_ref.values[a:b], 160.0)
+    # 2 Pavg / Rleak over the plunger area, Pavg = 3 cmH2O for 14.9 s
+    hand_mm = 2 * 3 * 98.0665 * 14.9 / 7e12 / (rig.plunger_area_mm2 * 1e-6) * 1e3
+    assert predicted_mm == pytest.approx(hand_mm, rel=1e-3)
+    assert drift_mm == pytest.approx(predicted_mm, rel=0.02)
+
+
+def test_a_run_longer_than_the_leak_allows_is_warned_and_stops_at_the_stroke_limit(
+    write_protocol, tmp_path, caplog
+):
+    data = small_protocol(
+        {"name": "flow", "duration_s": 80, "dP": 1, "Pavg": 3},
+        rig={"leak_resistance_Pa_s_per_m3": 7e11},
+    )
+    run = acquire(write_protocol(data), tmp_path / "run", progress=False)
+    assert "take about 40 mm of plunger travel" in caplog.text
+    assert run.outcome.status == "aborted" and "Motor(s) out of range" in run.outcome.reason
 
 
 def test_stroke_interlock_stops_the_run_safely_and_leaves_a_readable_run(write_protocol, tmp_path):

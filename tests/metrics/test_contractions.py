@@ -302,44 +302,14 @@ def table(rows):
 
 def test_summarize_against_hand_values():
     base = {"stroke_volume": 1.0, "half_relaxation_time": 1.0, "contraction_time": 0.8}
-    rows = [
-        dict(
-            base,
-            t_start=1,
-            t_min=2,
-            t_end=4,
-            EDD=600,
-            ESD=500,
-            amplitude=100,
-            EF=0.3,
-            relaxation_time=2.0,
-            complete=True,
-        ),
-        dict(
-            base,
-            t_start=11,
-            t_min=12,
-            t_end=14,
-            EDD=620,
-            ESD=520,
-            amplitude=100,
-            EF=0.2,
-            relaxation_time=3.0,
-            complete=True,
-        ),
-        dict(
-            base,
-            t_start=np.nan,
-            t_min=0.2,
-            t_end=1.0,
-            EDD=np.nan,
-            ESD=510,
-            amplitude=np.nan,
-            EF=np.nan,
-            relaxation_time=0.8,
-            complete=False,
-        ),
+    names = ("t_start", "t_min", "t_end", "EDD", "ESD", "amplitude", "EF", "relaxation_time",
+             "complete")  # fmt: skip
+    values = [
+        (1, 2, 4, 600, 500, 100, 0.3, 2.0, True),
+        (11, 12, 14, 620, 520, 100, 0.2, 3.0, True),
+        (np.nan, 0.2, 1.0, np.nan, 510, np.nan, np.nan, 0.8, False),
     ]
+    rows = [dict(base, **dict(zip(names, v, strict=True))) for v in values]
     d = np.array([600.0, 500.0, 620.0, 520.0])
     s = summarize(table(rows), 30.0, diameter_um=d, passive_diameter_um=700.0)
     assert set(s) == set(SUMMARY_UNITS)

@@ -15,6 +15,7 @@ import pytest
 from elps.acquisition.camera import edge_positions_px, render_frame
 from elps.acquisition.config import CameraConfig
 from elps.errors import InputError
+from elps.processing import diameter
 from elps.processing.diameter import (
     COLUMNS_UNITS,
     TrackerSettings,
@@ -150,15 +151,16 @@ def test_axis_found_from_the_image():
         assert detect_axis(frame) == axis
 
 
+def _pinned_sequence(n_frames: int, seed: int, **pin) -> tuple[np.ndarray, np.ndarray]:
+    """``bench.sequence`` of a horizontal vessel with a dissection pin (``bench.add_pin``
+    options ``pin``) by the low wall of every frame: (frames, true outer diameters px)."""
+    frames, outer_px, _, edges = bench.sequence(n_frames, CameraConfig(), seed=seed)
+    pinned = [bench.add_pin(f, e, True, **pin) for f, e in zip(frames, edges, strict=True)]
+    return np.stack(pinned), outer_px
+
+
 def test_roi_limits_the_scan_lines():
-    config = CameraConfig()
-    frames, outer_px, _, edges = bench.sequence(4, config, seed=8)
-    pinned = np.stack(
-        [
-            bench.add_pin(f, e, True, gap_px=2.0, tip_along=0.3)
-            for f, e in zip(frames, edges, strict=True)
-        ]
-    )
+    pinned, outer_px = _pinned_sequence(4, seed=8, gap_px=2.0, tip_along=0.3)
     table = track_frames(pinned, roi=(320, 0, 640, 480))  # the pin lies left of x = 200
     assert _rms(table["outer_diameter"] - outer_px) < 0.1
     geometry = detect_edges(pinned, roi=(320, 0, 640, 480)).geometry
@@ -178,14 +180,7 @@ def test_pin_bubbles_and_focus_drift(axis):
 
 
 def test_a_pin_in_nearly_half_the_lines_is_rejected():
-    config = CameraConfig()
-    frames, outer_px, _, edges = bench.sequence(6, config, seed=9)
-    pinned = np.stack(
-        [
-            bench.add_pin(f, e, True, gap_px=3.0, angle_deg=6.0)
-            for f, e in zip(frames, edges, strict=True)
-        ]
-    )
+    pinned, outer_px = _pinned_sequence(6, seed=9, gap_px=3.0, angle_deg=6.0)
     table = track_frames(pinned)
     assert _rms(table["outer_diameter"] - outer_px) < 0.2
 
@@ -355,18 +350,52 @@ def _small_frames(n: int = 12) -> np.ndarray:
     )
 
 
-def test_track_video_camera_folder_matches_in_memory(tmp_path):
-    frames = _small_frames()
-    with VideoWriter(tmp_path / "camera", 30.0, 320, 240, codec="FFV1", segment_frames=5) as w:
+def _camera_folder(path, frames, codec="Y800"):
+    with VideoWriter(path, 30.0, 320, 240, codec=codec, segment_frames=5) as w:
         for frame in frames:
             assert w.write(frame) is not None
-    assert sorted(p.name for p in (tmp_path / "camera").iterdir())[:2] == [
+    return path
+
+
+@pytest.mark.parametrize(("codec", "workers"), [("Y800", 1), ("Y800", 2), ("FFV1", None)])
+def test_track_video_camera_folder_matches_in_memory(tmp_path, codec, workers):
+    # 12 frames in segments of 5: with 2 workers each process tracks whole segments
+    frames = _small_frames()
+    camera = _camera_folder(tmp_path / "camera", frames, codec)
+    assert [p.name for p in sorted(camera.glob("*.avi"))] == [
         "video_0000.avi",
         "video_0001.avi",
+        "video_0002.avi",
     ]
-    from_video = track_video(tmp_path / "camera", um_per_px=4.0, chunk_frames=4, progress=False)
+    from_video = track_video(camera, um_per_px=4.0, chunk_frames=4, workers=workers, progress=False)
     in_memory = track_frames(frames, um_per_px=4.0)
     pd.testing.assert_frame_equal(from_video, in_memory)
+
+
+def test_track_video_stops_at_a_frame_that_does_not_decode_with_any_workers(tmp_path, monkeypatch):
+    # frame 7 (in the second segment) does not decode: the video reader stops there, and
+    # the parallel tracking drops the later segments too, so both give frames 0-6
+    frames = _small_frames()
+    camera = _camera_folder(tmp_path / "camera", frames)
+    read_frames = diameter.video.read_frames
+
+    def failing(directory, start=0, stop=None, **kwargs):
+        for index, frame in read_frames(directory, start, stop, **kwargs):
+            if index == 7:
+                return
+            yield index, frame
+
+    monkeypatch.setattr(diameter.video, "read_frames", failing)
+    expected = track_frames(frames[:7])
+    for workers in (1, 2):
+        pd.testing.assert_frame_equal(track_video(camera, workers=workers), expected)
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, "2"])
+def test_track_video_refuses_bad_workers(tmp_path, workers):
+    camera = _camera_folder(tmp_path / "camera", _small_frames())
+    with pytest.raises(InputError, match="workers: expected an integer >= 1 or None"):
+        track_video(camera, workers=workers)
 
 
 def test_track_video_single_file_and_tiff(tmp_path):

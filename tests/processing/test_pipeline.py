@@ -203,30 +203,12 @@ def test_a_killed_run_is_processed_without_its_last_second(video_run, tmp_path, 
 
 
 @pytest.mark.slow
-def test_a_really_killed_run_is_processed(write_protocol, tmp_path, caplog):
+def test_a_really_killed_run_is_processed(write_protocol, start_realtime_run, tmp_path, caplog):
     path = write_protocol(
         small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}, camera=True)
     )
     run_dir = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "elps.cli",
-            "acquire",
-            str(path),
-            "--out",
-            str(run_dir),
-            "--realtime",
-            "--quiet",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 60
-    while not (run_dir / "control.bin").exists() or (run_dir / "control.bin").stat().st_size < 8:
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.02)
+    proc, _ = start_realtime_run(path, run_dir)
     time.sleep(3.5)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
