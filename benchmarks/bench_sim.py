@@ -40,7 +40,7 @@ def run(path: Path) -> tuple[float, float, int]:
     return wall, rss, video
 
 
-def constant_protocol(duration_s: float, camera: bool, codec: str = "HFYU") -> Path:
+def constant_protocol(duration_s: float, camera: bool, codec: str = "Y800") -> Path:
     path = protocol_variant("validation", camera={"enabled": camera, "codec": codec})
     data = yaml.safe_load(path.read_text())
     data["stages"] = [{"name": "flow", "duration_s": duration_s, "dP": 1, "Pavg": 3}]
@@ -57,10 +57,11 @@ def main() -> None:
     print("| case | simulated s | wall s | real-time factor | peak RSS MiB | video MB/min |")
     print("|---|---|---|---|---|---|")
     cases = [
-        ("no camera", args.plain_s, False, "HFYU"),
+        ("no camera", args.plain_s, False, "Y800"),
+        ("camera 640x480 Y800 (default)", args.camera_s, True, "Y800"),
         ("camera 640x480 HFYU", args.camera_s, True, "HFYU"),
         ("camera 640x480 FFV1", args.camera_s, True, "FFV1"),
-        ("no camera, long run", args.hour_s, False, "HFYU"),
+        ("no camera, long run", args.hour_s, False, "Y800"),
     ]
     for label, seconds, camera, codec in cases:
         wall, rss, video = run(constant_protocol(seconds, camera, codec))

@@ -40,7 +40,7 @@ import queue
 import re
 import struct
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -344,8 +344,14 @@ def gray(image: np.ndarray) -> np.ndarray:
 
 
 def _read(
-    segments: list[_Segment], start: int, stop: int, decode_threads: int | None
+    segments: list[_Segment],
+    start: int,
+    stop: int,
+    decode_threads: int | None,
+    into: Callable[[int], np.ndarray] | None = None,
 ) -> Iterator[tuple[int, np.ndarray]]:
+    """``(index, frame)`` for indices in [start, stop); ``into(index)`` gives the (h, w) array
+    to decode that frame into (gray streams are decoded straight into it), None a new one."""
     for seg in segments:
         first, last = max(start, seg.first_index), min(stop, seg.first_index + seg.n_frames)
         if first >= last:
@@ -357,13 +363,26 @@ def _read(
                 for _ in range(skip):
                     capture.grab()
             for index in range(first, last):
-                ok, image = capture.read()
+                out = None if into is None else into(index)
+                ok, image = capture.read() if out is None else capture.read(out)
                 if not ok:
                     log.warning("%s: frame %d does not decode; stopping there", seg.path, index)
                     return
-                yield index, gray(image)
+                if out is None:
+                    yield index, gray(image)
+                else:
+                    if not np.shares_memory(image, out):
+                        out[...] = gray(image)
+                    yield index, out
         finally:
             capture.release()
+
+
+def _range(directory: str | Path, start: int, stop: int | None) -> tuple[list[_Segment], int]:
+    _check_range(start, stop)
+    segments = _segments(directory)
+    total = sum(s.n_frames for s in segments)
+    return segments, max(start, total if stop is None else min(stop, total))
 
 
 def read_frames(
@@ -379,10 +398,41 @@ def read_frames(
     warning) at a frame that does not decode. ``decode_threads``: FFmpeg's decoding threads
     (None: FFmpeg's choice, one per CPU; 1 where several readers run side by side).
     """
-    _check_range(start, stop)
-    segments = _segments(directory)
-    total = sum(s.n_frames for s in segments)
-    return _read(segments, start, total if stop is None else min(stop, total), decode_threads)
+    segments, stop = _range(directory, start, stop)
+    return _read(segments, start, stop, decode_threads)
+
+
+def read_chunks(
+    directory: str | Path,
+    chunk_frames: int = 256,
+    start: int = 0,
+    stop: int | None = None,
+    *,
+    decode_threads: int | None = None,
+) -> Iterator[np.ndarray]:
+    """Frames ``[start, stop)`` as consecutive ``(k <= chunk_frames, height, width)`` uint8
+    stacks, each a new array that frames are decoded straight into (no per-frame copies);
+    the arguments and the early stop are those of :func:`read_frames`."""
+    if not (isinstance(chunk_frames, int | np.integer) and chunk_frames >= 1):
+        raise InputError(f"chunk_frames: expected an integer >= 1, got {chunk_frames!r}")
+    segments, stop = _range(directory, start, stop)
+    height, width = next(((s.height, s.width) for s in segments if s.width), (0, 0))
+    chunk, first = np.empty((0, height, width), np.uint8), start
+
+    def into(index: int) -> np.ndarray:
+        nonlocal chunk, first
+        if index - first >= len(chunk):
+            size = min(chunk_frames, stop - index)
+            chunk, first = np.empty((size, height, width), np.uint8), index
+        return chunk[index - first]
+
+    n = 0
+    for index, _ in _read(segments, start, stop, decode_threads, into):
+        n = index - first + 1
+        if n == len(chunk):
+            yield chunk
+    if 0 < n < len(chunk):
+        yield chunk[:n]
 
 
 def load_frames(directory: str | Path, start: int = 0, stop: int | None = None) -> np.ndarray:
@@ -390,14 +440,7 @@ def load_frames(directory: str | Path, start: int = 0, stop: int | None = None) 
 
     An empty range gives shape ``(0, height, width)`` (``(0, 0, 0)`` when no header is on disk).
     """
-    _check_range(start, stop)
-    segments = _segments(directory)
-    total = sum(s.n_frames for s in segments)
-    stop = total if stop is None else min(stop, total)
+    segments, stop = _range(directory, start, stop)
     height, width = next(((s.height, s.width) for s in segments if s.width), (0, 0))
-    frames = np.empty((max(stop - start, 0), height, width), np.uint8)
-    n = 0
-    for index, image in _read(segments, start, stop, None):
-        frames[index - start] = image
-        n += 1
-    return frames[:n]
+    chunks = read_chunks(directory, max(stop - start, 1), start, stop)
+    return next(chunks, np.empty((0, height, width), np.uint8))

@@ -843,13 +843,13 @@ def frame_count(source: str | Path) -> int:
 
 def read_chunks(source: str | Path, chunk_frames: int = 256) -> Iterator[np.ndarray]:
     """Stream the grey frames of ``source`` as (k <= chunk_frames, h, w) uint8 stacks, in
-    order: a run's camera/ folder of ``video_NNNN.avi`` segments (:func:`elps.video.read_frames`),
+    order: a run's camera/ folder of ``video_NNNN.avi`` segments (:func:`elps.video.read_chunks`),
     a multi-page TIFF (``cv2.imreadmulti``) or any video file ``cv2.VideoCapture`` reads."""
     if not (isinstance(chunk_frames, int | np.integer) and chunk_frames >= 1):
         raise InputError(f"chunk_frames: expected an integer >= 1, got {chunk_frames!r}")
     path = Path(source)
     if path.is_dir():
-        yield from _batches((frame for _, frame in video.read_frames(path)), chunk_frames)
+        yield from video.read_chunks(path, chunk_frames)
     elif not path.is_file():
         raise InputError(f"{path}: no such video file, TIFF or camera folder")
     elif path.suffix.lower() in _TIFF_SUFFIXES:
@@ -864,8 +864,8 @@ def _track_span(
     """Per-frame values (pixels, before the temporal step) of video indices [start, stop) of a
     camera folder: one worker's share of :func:`track_video`. Fewer rows than frames when a
     frame does not decode (reading stops there)."""
-    frames = (f for _, f in video.read_frames(directory, start, stop, decode_threads=1))
-    tables = [_measure(c, geometry, settings).per_frame for c in _batches(frames, _CHUNK_FRAMES)]
+    chunks = video.read_chunks(directory, _CHUNK_FRAMES, start, stop, decode_threads=1)
+    tables = [_measure(c, geometry, settings).per_frame for c in chunks]
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
 
 

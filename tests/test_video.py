@@ -20,6 +20,7 @@ from elps.video import (
     VideoWriter,
     count_frames,
     load_frames,
+    read_chunks,
     read_frames,
     segment_path,
     segment_spans,
@@ -55,6 +56,10 @@ def test_round_trip_error_per_codec(tmp_path, codec):
     _write(tmp_path, frames, codec=codec)
     decoded = load_frames(tmp_path)
     assert decoded.shape == frames.shape and decoded.dtype == np.uint8
+    # gray streams are decoded straight into the chunks, colour ones converted into them
+    chunks = list(read_chunks(tmp_path, chunk_frames=5))
+    assert [len(c) for c in chunks] == [5, 5, 2]
+    np.testing.assert_array_equal(np.concatenate(chunks), decoded)
     error = np.abs(decoded.astype(int) - frames).max()
     assert error <= MAX_ERROR[codec], f"{codec}: max error {error} grey levels"
     if codec == "MJPG":
@@ -96,6 +101,11 @@ def test_segment_boundaries_and_ranges(tmp_path):
     assert load_frames(tmp_path, 18, 99).shape == (2, H, W)
     assert load_frames(tmp_path, 25).shape == (0, H, W)
     assert segment_spans(tmp_path) == [(0, 7), (7, 14), (14, 20)]
+    chunks = list(read_chunks(tmp_path, chunk_frames=6, start=2, stop=17))
+    assert [len(c) for c in chunks] == [6, 6, 3]  # chunks run across segment files
+    np.testing.assert_array_equal(np.concatenate(chunks), frames[2:17])
+    with pytest.raises(InputError, match="chunk_frames"):
+        next(read_chunks(tmp_path, chunk_frames=0))
     one_thread = list(read_frames(tmp_path, 3, 12, decode_threads=1))
     np.testing.assert_array_equal(np.array([f for _, f in one_thread]), frames[3:12])
 

@@ -377,15 +377,15 @@ def test_track_video_stops_at_a_frame_that_does_not_decode_with_any_workers(tmp_
     # the parallel tracking drops the later segments too, so both give frames 0-6
     frames = _small_frames()
     camera = _camera_folder(tmp_path / "camera", frames)
-    read_frames = diameter.video.read_frames
+    decode = diameter.video._read
 
-    def failing(directory, start=0, stop=None, **kwargs):
-        for index, frame in read_frames(directory, start, stop, **kwargs):
+    def failing(segments, start, stop, *args):
+        for index, frame in decode(segments, start, stop, *args):
             if index == 7:
                 return
             yield index, frame
 
-    monkeypatch.setattr(diameter.video, "read_frames", failing)
+    monkeypatch.setattr(diameter.video, "_read", failing)
     expected = track_frames(frames[:7])
     for workers in (1, 2):
         pd.testing.assert_frame_equal(track_video(camera, workers=workers), expected)
