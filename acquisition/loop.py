@@ -253,6 +253,7 @@ def run_protocol(
                 )
                 last_bar = now
         k = n_ticks
+        bar.update(round(n_ticks / rate_hz - bar.n, 3))
     except Interlock as exc:
         backend.safe_state()
         status, reason = "aborted", f"interlock: {exc}"

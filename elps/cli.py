@@ -169,6 +169,14 @@ def process_main(argv: Sequence[str] | None = None) -> int:
         help="Q_mean is Eq. 9 alone (no correction for the compliances' storage)",
     )
     parser.add_argument(
+        "--womersley-hz",
+        type=float,
+        default=None,
+        metavar="F",
+        help="frequency of the Womersley number, Hz (default: the diameter's dominant "
+        "frequency, the vessel's pumping; runs under 100 s have none, and Wo is then empty)",
+    )
+    parser.add_argument(
         "--scheduler",
         default=None,
         metavar="ADDRESS",
@@ -191,6 +199,7 @@ def process_main(argv: Sequence[str] | None = None) -> int:
         "window_s": args.window_s,
         "diameter": args.diameter,
         "compliance_correction": not args.no_compliance_correction,
+        "womersley_frequency_hz": args.womersley_hz,
     }
     try:
         results = process_runs(

@@ -482,8 +482,9 @@ def process_run(
             )
         if not np.isfinite(womersley_frequency_hz):
             notes.append(
-                "no dominant diameter frequency (no diameter, or a run under 100 s): Wo is "
-                "NaN; give womersley_frequency_hz"
+                "Wo not computed: the diameter has no dominant frequency (no diameter, or a "
+                "run under 100 s); set one with elps-process --womersley-hz F or "
+                "process_run(..., womersley_frequency_hz=F)"
             )
     windows = window_table(
         ticks,

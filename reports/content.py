@@ -61,8 +61,9 @@ class RunReport:
     sections as YAML text. ``warnings``: quality warnings, each a sentence; ``notes``: the
     processing notes. ``tracking``: :func:`~elps.reports.figures.tracking_errors`;
     ``metrics``: ``summarize_stages`` (units in ``.attrs["units"]``); ``contractions``: one
-    row per contraction; ``fits``: the fits table (:data:`FITS_COLUMNS`). ``figures``:
-    (title, Figure) pairs in display order.
+    row per contraction; ``fits``: the fits made (:data:`FITS_COLUMNS`); ``fits_not_made``:
+    how many the processing could not make (too few windows; ``fits.csv`` says why).
+    ``figures``: (title, Figure) pairs in display order.
     """
 
     run_dir: Path
@@ -76,6 +77,7 @@ class RunReport:
     contractions: pd.DataFrame
     fits: pd.DataFrame
     figures: tuple[tuple[str, Figure], ...]
+    fits_not_made: int = 0
 
 
 def stage_names(metadata: dict[str, Any], ticks: pd.DataFrame) -> list[str]:
@@ -256,8 +258,9 @@ def build_run_report(processed: ProcessedRun) -> RunReport:
     names = stage_names(metadata, processed.ticks)
     tracking = figures.tracking_errors(processed.ticks, names)
     metrics, contractions = stage_metrics(processed, names)
-    fits = processed.fits_table
-    fits = fits[[c for c in FITS_COLUMNS if c in fits]] if len(fits) else fits
+    table = processed.fits_table
+    made = table[table["success"].astype(bool)] if "success" in table else table
+    fits = made[[c for c in FITS_COLUMNS if c in made]] if len(made) else made
     figs: list[tuple[str, Figure]] = [
         (
             "Pressure tracking, diameter and valve (Fig. 4/5)",
@@ -296,6 +299,7 @@ def build_run_report(processed: ProcessedRun) -> RunReport:
         contractions=contractions,
         fits=fits,
         figures=tuple(figs),
+        fits_not_made=len(table) - len(made),
     )
 
 

@@ -61,6 +61,8 @@ _RUN = _ENV.from_string(
 {% endfor %}
 <h2>Trend fits</h2>
 {% if fits %}{{ fits | safe }}{% else %}<p>No fits.</p>{% endif %}
+{% if fits_not_made %}<p>{{ fits_not_made }} fit(s) not made: too few windows in their
+selection (fits.csv gives each one's reason).</p>{% endif %}
 <h2>Configuration</h2>
 <pre>{{ configuration }}</pre>
 </body></html>
@@ -128,6 +130,7 @@ def run_html(report: RunReport) -> str:
         tracking=table_html(report.tracking),
         figures=[(caption, figure_png_base64(fig)) for caption, fig in report.figures],
         fits=table_html(report.fits) if len(report.fits) else "",
+        fits_not_made=report.fits_not_made,
         configuration=report.configuration,
     )
 

@@ -83,8 +83,11 @@ def run_pages(report: RunReport) -> Iterator[Figure]:
         yield fig
     if len(report.fits):
         fits = report.fits.drop(columns=["formula"], errors="ignore")
+        title = "Trend fits"
+        if report.fits_not_made:
+            title += f" ({report.fits_not_made} not made: too few windows, see fits.csv)"
         for start in range(0, len(fits), 40):
-            yield table_page("Trend fits", fits.iloc[start : start + 40].reset_index(drop=True))
+            yield table_page(title, fits.iloc[start : start + 40].reset_index(drop=True))
     yield from text_pages("Configuration", report.configuration.splitlines())
 
 

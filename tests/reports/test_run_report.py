@@ -22,6 +22,7 @@ from elps.reports.content import (
     quality_warnings,
     write_run_report,
 )
+from elps.reports.html import run_html
 from elps.reports.pdf import run_pages
 
 
@@ -138,6 +139,11 @@ def test_report_content(processed):
         "Pressure tracking, diameter and valve",
         "Window means: flow, diameter, wall shear stress; stages and valve",
     ]
+    # only the fits made are tabled; the others are counted (fits.csv keeps their reasons)
+    made = processed.fits_table["success"].astype(bool)
+    assert len(report.fits) == made.sum() and report.fits_not_made == (~made).sum()
+    assert report.fits_not_made > 0  # single-window stages cannot be fitted
+    assert f"{report.fits_not_made} fit(s) not made" in run_html(report)
 
 
 def test_contractions_figure_marks_every_contraction():
