@@ -265,6 +265,11 @@ def acquire(
         raise InputError(
             f"--port: the {backend_name} backend needs a serial port (e.g. /dev/ttyUSB0)"
         )
+    if opts.realtime_priority is not None and backend_name != "link":
+        raise InputError(
+            f"realtime_priority: only the link backend runs its control loop under SCHED_FIFO; "
+            f"expected None on the {backend_name} backend"
+        )
     if backend_name == "uno32" and opts.uno32_mode not in ("c", "i", "d"):
         raise InputError(f"--uno32-mode {opts.uno32_mode}: expected c, i or d")
     if command_delay_ticks not in (None, 0, 1) or (command_delay_ticks and backend_name != "sim"):

@@ -14,8 +14,9 @@ from elps.acquisition.config import RigConfig, SafetyConfig
 from elps.acquisition.loop import FLAG_INTERLOCK, check_interlocks
 from elps.acquisition.protocol import sample_protocol_path
 from elps.acquisition.rig import leak_travel_mm
-from elps.acquisition.session import acquire
+from elps.acquisition.session import SerialOptions, acquire
 from elps.acquisition.valve import ValveLogic
+from elps.errors import InputError
 
 
 def events(run_dir):
@@ -146,3 +147,21 @@ def test_controller_model_choice_is_recorded(write_protocol, tmp_path, model):
     meta = json.loads((run.run_dir / "metadata.json").read_text())
     assert meta["model"]["Ts_s"] == pytest.approx(1 / 160)
     assert meta["model"]["order"] == (6 if model == "reference" else 8)
+
+
+@pytest.mark.parametrize(
+    ("backend", "options", "message"),
+    [
+        ("sim", SerialOptions(realtime_priority=5), "realtime_priority: only the link backend"),
+        ("link", SerialOptions(), "--port: the link backend needs a serial port"),
+        ("uno32", SerialOptions(port="/dev/null", uno32_mode="x"), "--uno32-mode x: expected"),
+        ("can", SerialOptions(), "--backend can: expected one of"),
+    ],
+)
+def test_bad_backend_options_are_refused_before_anything_runs(
+    write_protocol, tmp_path, backend, options, message
+):
+    path = write_protocol(small_protocol())
+    with pytest.raises(InputError, match=message):
+        acquire(path, tmp_path / "run", backend=backend, serial_options=options, progress=False)
+    assert not (tmp_path / "run").exists()
