@@ -870,14 +870,14 @@ def _track_span(
 
 
 def _worker_count(workers: int | None, n_spans: int) -> int:
-    if workers is None:
-        if multiprocessing.current_process().daemon:
-            return 1  # a daemonic process (a Dask worker, a pool's child) may not start others
-        if "fork" not in multiprocessing.get_all_start_methods():
-            return 1
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-    elif not (isinstance(workers, int | np.integer) and workers >= 1):
+    if workers is not None and not (isinstance(workers, int | np.integer) and workers >= 1):
         raise InputError(f"workers: expected an integer >= 1 or None, got {workers!r}")
+    if multiprocessing.current_process().daemon:
+        return 1  # a daemonic process (a Dask worker, a pool's child) may not start others
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
     return max(1, min(int(workers), n_spans))
 
 
@@ -948,8 +948,8 @@ def track_video(
     """:func:`track_frames` on a video file, a multi-page TIFF or a run's camera/ folder of
     segments, decoded and tracked ``chunk_frames`` frames at a time so that memory stays
     bounded. ``workers``: processes that decode and track a camera folder's segments side by
-    side (None: one per CPU where processes can be forked, else 1; the result is the same
-    table as with 1). ``progress``: show a tqdm bar (None: only when there is more than one
+    side (None: one per CPU; always 1 where processes cannot be forked or inside a daemonic
+    process such as a Dask worker; the result is the same table as with 1). ``progress``: show a tqdm bar (None: only when there is more than one
     chunk). Returns the table of :func:`track_frames`, frames numbered from 0 in video order."""
     total = frame_count(source)
     folder = Path(source).is_dir()

@@ -391,6 +391,21 @@ def test_track_video_stops_at_a_frame_that_does_not_decode_with_any_workers(tmp_
         pd.testing.assert_frame_equal(track_video(camera, workers=workers), expected)
 
 
+def test_track_video_in_a_daemonic_process_starts_no_workers(tmp_path, monkeypatch):
+    # a Dask worker is daemonic and may not start processes: tracking stays in it
+    frames = _small_frames()
+    camera = _camera_folder(tmp_path / "camera", frames)
+    monkeypatch.setattr(
+        diameter.multiprocessing, "current_process", lambda: type("P", (), {"daemon": True})()
+    )
+
+    def no_pool(*args, **kwargs):
+        raise AssertionError("a process pool was started")
+
+    monkeypatch.setattr(diameter, "ProcessPoolExecutor", no_pool)
+    pd.testing.assert_frame_equal(track_video(camera, workers=2), track_frames(frames))
+
+
 @pytest.mark.parametrize("workers", [0, -1, 1.5, "2"])
 def test_track_video_refuses_bad_workers(tmp_path, workers):
     camera = _camera_folder(tmp_path / "camera", _small_frames())
