@@ -125,7 +125,9 @@ def tracking_figure(
         ax.plot(t, ticks[f"{q}_ref"].to_numpy()[s], color="k", lw=1.0, ls="--", label="reference")
         rms = errors.loc["all", f"{q}_rms_error"]
         ax.set_ylabel(f"{q} (cmH2O)")
-        ax.set_title(f"{q}: RMS tracking error {rms:.3f} cmH2O", fontsize=8, loc="right")
+        # above the stage names on the first axes, which sit just over its top edge
+        pad = 14 if ax is axes[0] else 4
+        ax.set_title(f"{q}: RMS tracking error {rms:.3f} cmH2O", fontsize=8, loc="right", pad=pad)
     axes[0].legend(loc="upper left", fontsize=7)
     ax = axes[2]
     _shade_stages(ax, spans, stage_names, label=False)
