@@ -24,7 +24,10 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
 4. Inner edges. Walking out from each line's centre, the first sample darker than the
    lumen (median grey of the central quarter on that side) by ``inner_level_fraction`` of the
    lumen-to-wall contrast; then the nearest rising-gradient peak within ``inner_refine_px``,
-   parabola-refined.
+   parabola-refined, taken at a derivative scale of ``inner_sigma_wall_fraction`` of the
+   line's wall rounded up to a multiple of 0.25 px below ``edge_sigma_px`` (within
+   [``min_inner_sigma_px``, ``edge_sigma_px``]): the wall brightens towards the lumen before
+   the step into it, and a wider derivative merges the two into one peak inside the wall.
 5. Robust combination. Per frame, Siegel's repeated-median line through the per-line
    diameters along the axis (a tapering vessel is not an outlier; up to half of the lines
    may be wrong); lines further than ``outlier_mad`` robust sigmas from it are rejected; the
@@ -74,6 +77,9 @@ _MAD_TO_SIGMA = 1.4826
 
 _TIFF_SUFFIXES = (".tif", ".tiff")
 
+_INNER_SCALE_STEP_PX = 0.25
+"""Spacing of the derivative scales tried for inner edges (step 4), pixels."""
+
 COLUMNS_UNITS = {
     "outer_diameter": "um",
     "inner_diameter": "um",
@@ -113,6 +119,10 @@ class TrackerSettings:
     inner_level_fraction: fraction of the lumen-to-wall contrast below the lumen that marks
         the wall when walking out from the centre.
     inner_refine_px: radius of the search for the rising-gradient peak of an inner edge.
+    inner_sigma_wall_fraction: the rising gradient of an inner edge is taken at the smallest
+        of the scales ``edge_sigma_px``, ``edge_sigma_px`` - 0.25, ... not below this fraction
+        of the line's wall (outer edge to the level crossing) ...
+    min_inner_sigma_px: ... and not below this scale, pixels.
     min_wall_px: thinnest wall looked for (inner edges lie at least this far inside).
     outlier_mad: lines further than this many robust sigmas from the frame's trend are
         rejected.
@@ -137,6 +147,8 @@ class TrackerSettings:
     min_diameter_px: float = 20.0
     inner_level_fraction: float = 0.3
     inner_refine_px: int = 3
+    inner_sigma_wall_fraction: float = 0.1
+    min_inner_sigma_px: float = 0.75
     min_wall_px: float = 3.0
     outlier_mad: float = 3.5
     min_spread_px: float = 0.5
@@ -157,6 +169,8 @@ class TrackerSettings:
             "coarse_tolerance_fraction",
             "min_diameter_px",
             "inner_refine_px",
+            "inner_sigma_wall_fraction",
+            "min_inner_sigma_px",
             "outlier_mad",
             "min_spread_px",
             "min_edge_snr",
@@ -256,6 +270,15 @@ def _gaussian(profiles: np.ndarray, sigma_px: float, order: int) -> np.ndarray:
         flat, cv2.CV_32F, kernel.astype(np.float32)[None, :], borderType=cv2.BORDER_REPLICATE
     )
     return out.reshape(profiles.shape)
+
+
+def _gaussian_span(profiles: np.ndarray, sigma_px: float, x0: int, x1: int) -> np.ndarray:
+    """Gaussian derivative of (n, L, X) ``profiles`` over samples [x0, x1) only: the filter
+    runs on that span plus its kernel's reach, so the values equal those of
+    ``_gaussian(profiles, sigma_px, 1)[..., x0:x1]``."""
+    reach = max(1, int(np.ceil(4 * sigma_px)))
+    lo, hi = max(0, x0 - reach), min(profiles.shape[-1], x1 + reach)
+    return _gaussian(profiles[..., lo:hi], sigma_px, order=1)[..., x0 - lo : x1 - lo]
 
 
 def _derivative_noise_gain(sigma_px: float) -> float:
@@ -398,9 +421,9 @@ def _peak_near(strength: np.ndarray, centre: np.ndarray, radius: int) -> np.ndar
     idx = np.clip(centre[..., None] + offsets, 1, strength.shape[-1] - 2)
     here, before, after = (np.take_along_axis(strength, idx + k, axis=-1) for k in (0, -1, 1))
     is_peak = (here >= before) & (here > after)
-    by_value = radius + 1 + np.argsort(np.argsort(-here, axis=-1), axis=-1)
-    rank = np.where(is_peak, np.abs(offsets), by_value)
-    best = np.take_along_axis(idx, np.argmin(rank, axis=-1)[..., None], axis=-1)[..., 0]
+    nearest = np.argmin(np.where(is_peak, np.abs(offsets), radius + 1), axis=-1)
+    pick = np.where(is_peak.any(axis=-1), nearest, np.argmax(here, axis=-1))
+    best = np.take_along_axis(idx, pick[..., None], axis=-1)[..., 0]
     return np.where(centre >= 0, _parabolic(strength, best), np.nan)
 
 
@@ -548,10 +571,10 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     lo_x = np.where(found, outer_low - a0, 0.0)
     hi_x = np.where(found, outer_high - a0, 0.0)
     mid_x = np.round(0.5 * (lo_x + hi_x)).astype(np.intp)
-    inner_u = []
-    for strength, side, outer_u, mid_u, quarter in (
-        (falling[0], smooth[..., : a1 - a0], u_low, mid_x, (0.25, 0.5)),
-        (falling[1], np.flip(smooth[..., b0 - a0 :], -1), u_high, b1 - 1 - a0 - mid_x, (0.5, 0.75)),
+    crosses = []
+    for side, outer_u, mid_u, quarter in (
+        (smooth[..., : a1 - a0], u_low, mid_x, (0.25, 0.5)),
+        (np.flip(smooth[..., b0 - a0 :], -1), u_high, b1 - 1 - a0 - mid_x, (0.5, 0.75)),
     ):
         samples = np.round(lo_x[..., None] + (hi_x - lo_x)[..., None] * np.linspace(*quarter, 9))
         lumen = np.median(np.take_along_axis(smooth, samples.astype(np.intp), axis=-1), axis=-1)
@@ -561,8 +584,33 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         level = lumen - s.inner_level_fraction * (lumen - wall)
         start = np.where(found, np.minimum(mid_u, side.shape[-1] - 1), 0)
         stop = np.where(found, np.floor(outer_u + s.min_wall_px), 0).astype(np.intp)
-        cross = _first_below(side, start, stop, level)
-        inner_u.append(_peak_near(-strength, cross, s.inner_refine_px))
+        crosses.append(_first_below(side, start, stop, level))
+    # The rising-gradient peak nearest the crossing, at a derivative scale that resolves the
+    # step into the lumen from the wall's own brightening towards it: the smallest of
+    # edge_sigma_px, edge_sigma_px - 0.25, ..., min_inner_sigma_px not below
+    # inner_sigma_wall_fraction of the line's wall. A wider derivative merges the two into
+    # one peak inside the wall.
+    inner_u = [_peak_near(-f, c, s.inner_refine_px) for f, c in zip(falling, crosses, strict=True)]
+    finer_scales = np.arange(
+        s.edge_sigma_px - _INNER_SCALE_STEP_PX, s.min_inner_sigma_px - 1e-9, -_INNER_SCALE_STEP_PX
+    )
+    for sigma in finer_scales:
+        for k, (cross, outer_u, length) in enumerate(
+            ((crosses[0], u_low, a1 - a0), (crosses[1], u_high, b1 - b0))
+        ):
+            with np.errstate(invalid="ignore"):
+                finer = (cross >= 0) & (s.inner_sigma_wall_fraction * (cross - outer_u) <= sigma)
+            if not finer.any():
+                continue
+            # Only the samples the refinement can reach, [u0, u1) in u.
+            u0 = max(0, int(cross[finer].min()) - s.inner_refine_px - 1)
+            u1 = min(length, int(cross[finer].max()) + s.inner_refine_px + 2)
+            if k == 0:
+                rising = _gaussian_span(profiles, sigma, a0 + u0, a0 + u1)
+            else:
+                rising = -np.flip(_gaussian_span(profiles, sigma, b1 - u1, b1 - u0), -1)
+            fine_u = u0 + _peak_near(rising, np.where(finer, cross - u0, -1), s.inner_refine_px)
+            inner_u[k] = np.where(finer, fine_u, inner_u[k])
     inner_low = a0 + inner_u[0]
     inner_high = b1 - 1 - inner_u[1]
     inner_in, inner_w, inner_spread, n_inner = _robust_trend(
@@ -949,8 +997,9 @@ def track_video(
     segments, decoded and tracked ``chunk_frames`` frames at a time so that memory stays
     bounded. ``workers``: processes that decode and track a camera folder's segments side by
     side (None: one per CPU; always 1 where processes cannot be forked or inside a daemonic
-    process such as a Dask worker; the result is the same table as with 1). ``progress``: show a tqdm bar (None: only when there is more than one
-    chunk). Returns the table of :func:`track_frames`, frames numbered from 0 in video order."""
+    process such as a Dask worker; the result is the same table as with 1). ``progress``:
+    show a tqdm bar (None: only when there is more than one chunk). Returns the table of
+    :func:`track_frames`, frames numbered from 0 in video order."""
     total = frame_count(source)
     folder = Path(source).is_dir()
     if total == 0 and folder:

@@ -95,6 +95,36 @@ def test_default_camera_accuracy_outer_and_inner():
     assert _rms(table["inner_diameter"] - inner_px) < 1.0
 
 
+@pytest.mark.parametrize(
+    "overrides", [{}, {"noise_sigma": 0.0, "lumen_texture": 0.0}], ids=["default", "clean"]
+)
+def test_thin_wall_inner_edge_at_the_quickstart_resolution(overrides):
+    # The quickstart camera (320 x 240, 4 µm/px, blur 1 px) and a dilated vessel: a 36-44 µm
+    # wall is 9-11 px, so the wall's brightening ends 2.2-2.8 px (its inner quarter) outside
+    # the lumen step. A derivative as wide as the outer edges' (1.5 px) merges the two and read
+    # these inner diameters 2.5-3 px too wide; resolved, what is left is the lumen texture's
+    # scatter (about ±1 px per line, averaged over 24 lines) and 0.1 px of sampling bias.
+    config = CameraConfig(width_px=320, height_px=240, um_per_px=4.0, **overrides)
+    rng = np.random.default_rng(8)
+    outer_um = rng.uniform(700.0, 730.0, 16)
+    inner_um = outer_um - 2 * rng.uniform(36.0, 44.0, 16)
+    frames = np.stack(
+        [
+            render_frame(o, i, config=config, rng=rng, t_s=25.0 * k)
+            for k, (o, i) in enumerate(zip(outer_um, inner_um, strict=True))
+        ]
+    )
+    error = track_frames(frames)["inner_diameter"].to_numpy() - inner_um / 4.0
+    assert abs(np.mean(error)) < 0.3
+    assert _rms(error) < 0.5
+
+
+def test_inner_scale_settings_are_checked():
+    for field in ("inner_sigma_wall_fraction", "min_inner_sigma_px"):
+        with pytest.raises(InputError, match=f"TrackerSettings.{field}"):
+            TrackerSettings(**{field: 0.0})
+
+
 def test_microns_scale_and_units():
     config = CameraConfig()
     frames, outer_px, _, _ = bench.sequence(6, config, seed=7)
