@@ -253,7 +253,8 @@ def run_protocol(
                 )
                 last_bar = now
         k = n_ticks
-        bar.update(round(n_ticks / rate_hz - bar.n, 3))
+        bar.n = bar.total  # exact, so that the bar ends at 100 % with no time remaining
+        bar.refresh()
     except Interlock as exc:
         backend.safe_state()
         status, reason = "aborted", f"interlock: {exc}"
