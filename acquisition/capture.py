@@ -44,7 +44,6 @@ from pathlib import Path
 from typing import Protocol
 
 import cv2
-import numpy as np
 
 from elps.acquisition.backend import Backend
 from elps.acquisition.camera import CameraFrame
@@ -52,7 +51,7 @@ from elps.acquisition.config import CameraConfig
 from elps.acquisition.scheduling import normal_scheduling
 from elps.errors import InputError
 from elps.rundir import Column, TableWriter
-from elps.video import VideoWriter
+from elps.video import VideoWriter, gray
 
 log = logging.getLogger(__name__)
 
@@ -118,10 +117,6 @@ class FrameCounter:
         return self._index
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
-    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-
-
 class OpenCVSource:
     """A live camera (device index or path) or stream URL through ``cv2.VideoCapture``.
 
@@ -173,7 +168,7 @@ class OpenCVSource:
         else:
             t_camera_s = t_host_s
         frame = CameraFrame(
-            self._counter.index(t_camera_s), math.nan, t_camera_s, _gray(image), False
+            self._counter.index(t_camera_s), math.nan, t_camera_s, gray(image), False
         )
         return frame, t_host_s
 
@@ -228,7 +223,7 @@ class VideoFileSource:
             return None
         index = self._next
         self._next += 1
-        return CameraFrame(index, math.nan, index / self.fps, _gray(image), False), t_host_s
+        return CameraFrame(index, math.nan, index / self.fps, gray(image), False), t_host_s
 
     def _grab(self) -> bool:
         if self._capture.grab():

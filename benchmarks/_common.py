@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import yaml
@@ -31,3 +34,19 @@ def protocol_variant(name: str, directory: Path | None = None, **changes) -> Pat
     path = directory / f"{name}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+def child(code: str) -> tuple[float, float, str]:
+    """Run ``code`` in a fresh interpreter; (wall s, peak RSS MiB, its last stdout line)."""
+    code += (
+        "\nimport resource\nprint(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
+        "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
+    )
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"child failed:\n{proc.stderr[-3000:]}")
+    lines = proc.stdout.strip().splitlines()
+    rss = max(int(v) for v in lines[-1].split()) / 1024
+    return wall, rss, lines[-2] if len(lines) > 1 else ""

@@ -23,16 +23,14 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import protocol_variant  # noqa: E402
+from _common import child, protocol_variant  # noqa: E402
 
 from elps.acquisition.config import RigConfig  # noqa: E402
 from elps.video import count_frames  # noqa: E402
@@ -65,22 +63,6 @@ def hour_protocol(duration_s: float, directory: Path, codec: str, leak_factor: f
     data["stages"] = stages
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
-
-
-def child(code: str) -> tuple[float, float, str]:
-    """Run ``code`` in a fresh interpreter; (wall s, peak RSS MiB, its last stdout line)."""
-    code += (
-        "\nimport resource\nprint(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
-        "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
-    )
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        sys.exit(f"child failed:\n{proc.stderr[-3000:]}")
-    lines = proc.stdout.strip().splitlines()
-    rss = max(int(v) for v in lines[-1].split()) / 1024
-    return wall, rss, lines[-2] if len(lines) > 1 else ""
 
 
 def process_code(run: Path, **kwargs: object) -> str:

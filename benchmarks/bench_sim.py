@@ -11,31 +11,23 @@ without camera; the writer streams to disk, so memory does not grow with duratio
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import protocol_variant  # noqa: E402
+from _common import child, protocol_variant  # noqa: E402
 
 
 def run(path: Path) -> tuple[float, float, int]:
     """Acquire in a child process; returns (wall s, peak RSS MiB, video bytes)."""
     out = Path(tempfile.mkdtemp(prefix="elps-bench-sim-")) / "run"
-    code = (
-        "import resource, sys\n"
+    wall, rss, _ = child(
         "from elps.cli import acquire_main\n"
         f"acquire_main([{str(path)!r}, '--out', {str(out)!r}, '--quiet'])\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
     )
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    rss = int(proc.stdout.split()[-1]) / 1024
     video = sum(p.stat().st_size for p in (out / "camera").glob("video_*"))
     return wall, rss, video
 

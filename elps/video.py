@@ -40,7 +40,7 @@ import queue
 import re
 import struct
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -246,12 +246,23 @@ class VideoWriter:
 
 
 @dataclass(frozen=True)
-class _Segment:
+class Segment:
+    """One segment file as found on disk: its complete frames are the video indices
+    ``[start, stop)``; ``width`` and ``height`` from its header (0 when it has none)."""
+
     path: Path
     first_index: int
     n_frames: int
     width: int
     height: int
+
+    @property
+    def start(self) -> int:
+        return self.first_index
+
+    @property
+    def stop(self) -> int:
+        return self.first_index + self.n_frames
 
 
 def _segment_files(directory: Path) -> list[Path]:
@@ -295,7 +306,7 @@ def _scan_avi(path: Path) -> tuple[int, int, int]:
     return n_frames, width, height
 
 
-def _segments(directory: str | Path) -> list[_Segment]:
+def _segments(directory: str | Path) -> list[Segment]:
     directory = Path(directory)
     if not directory.is_dir():
         raise InputError(f"{directory}: expected a camera folder holding video_NNNN.avi files")
@@ -303,7 +314,7 @@ def _segments(directory: str | Path) -> list[_Segment]:
     first = 0
     for path in _segment_files(directory):
         n_frames, width, height = _scan_avi(path)
-        segments.append(_Segment(path, first, n_frames, width, height))
+        segments.append(Segment(path, first, n_frames, width, height))
         first += n_frames
     return segments
 
@@ -320,10 +331,10 @@ def _check_range(start: int, stop: int | None) -> None:
         )
 
 
-def segment_spans(directory: str | Path) -> list[tuple[int, int]]:
-    """``(start, stop)`` video indices (stop exclusive) of each segment file holding complete
-    frames, in order: units of work that decode independently."""
-    return [(s.first_index, s.first_index + s.n_frames) for s in _segments(directory) if s.n_frames]
+def segments(directory: str | Path) -> list[Segment]:
+    """The segment files of a camera folder that hold complete frames, in order: units of work
+    that decode independently (:func:`read_chunks` reads them without scanning again)."""
+    return [s for s in _segments(directory) if s.n_frames]
 
 
 def open_capture(path: str | Path, decode_threads: int | None = None) -> cv2.VideoCapture:
@@ -338,13 +349,13 @@ def open_capture(path: str | Path, decode_threads: int | None = None) -> cv2.Vid
 
 
 def gray(image: np.ndarray) -> np.ndarray:
-    """A decoded frame as (h, w) uint8 gray: as it is, or the first channel of a BGR image
-    (the three are equal for gray content)."""
-    return cv2.extractChannel(image, 0) if image.ndim == 3 else image
+    """A decoded or captured frame as (h, w) uint8 gray: as it is, or the luma of a BGR image
+    (exactly the grey level where the three channels are equal)."""
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 def _read(
-    segments: list[_Segment],
+    segments: Sequence[Segment],
     start: int,
     stop: int,
     decode_threads: int | None,
@@ -378,11 +389,11 @@ def _read(
             capture.release()
 
 
-def _range(directory: str | Path, start: int, stop: int | None) -> tuple[list[_Segment], int]:
+def _stop(segments: Sequence[Segment], start: int, stop: int | None) -> int:
+    """The end of the range [start, stop) within ``segments`` (stop None: their last frame)."""
     _check_range(start, stop)
-    segments = _segments(directory)
-    total = sum(s.n_frames for s in segments)
-    return segments, max(start, total if stop is None else min(stop, total))
+    end = segments[-1].stop if segments else 0
+    return max(start, end if stop is None else min(stop, end))
 
 
 def read_frames(
@@ -398,24 +409,26 @@ def read_frames(
     warning) at a frame that does not decode. ``decode_threads``: FFmpeg's decoding threads
     (None: FFmpeg's choice, one per CPU; 1 where several readers run side by side).
     """
-    segments, stop = _range(directory, start, stop)
-    return _read(segments, start, stop, decode_threads)
+    segments = _segments(directory)
+    return _read(segments, start, _stop(segments, start, stop), decode_threads)
 
 
 def read_chunks(
-    directory: str | Path,
+    source: str | Path | Sequence[Segment],
     chunk_frames: int = 256,
     start: int = 0,
     stop: int | None = None,
     *,
     decode_threads: int | None = None,
 ) -> Iterator[np.ndarray]:
-    """Frames ``[start, stop)`` as consecutive ``(k <= chunk_frames, height, width)`` uint8
-    stacks, each a new array that frames are decoded straight into (no per-frame copies);
-    the arguments and the early stop are those of :func:`read_frames`."""
+    """Frames ``[start, stop)`` of a camera folder, or of some of its :func:`segments`, as
+    consecutive ``(k <= chunk_frames, height, width)`` uint8 stacks, each a new array that
+    frames are decoded straight into (no per-frame copies); ``stop=None`` reads to the last
+    frame of ``source``; the early stop and ``decode_threads`` are those of :func:`read_frames`."""
     if not (isinstance(chunk_frames, int | np.integer) and chunk_frames >= 1):
         raise InputError(f"chunk_frames: expected an integer >= 1, got {chunk_frames!r}")
-    segments, stop = _range(directory, start, stop)
+    segments = _segments(source) if isinstance(source, str | Path) else list(source)
+    stop = _stop(segments, start, stop)
     height, width = next(((s.height, s.width) for s in segments if s.width), (0, 0))
     chunk, first = np.empty((0, height, width), np.uint8), start
 
@@ -440,7 +453,8 @@ def load_frames(directory: str | Path, start: int = 0, stop: int | None = None) 
 
     An empty range gives shape ``(0, height, width)`` (``(0, 0, 0)`` when no header is on disk).
     """
-    segments, stop = _range(directory, start, stop)
+    segments = _segments(directory)
+    stop = _stop(segments, start, stop)
     height, width = next(((s.height, s.width) for s in segments if s.width), (0, 0))
-    chunks = read_chunks(directory, max(stop - start, 1), start, stop)
+    chunks = read_chunks(segments, max(stop - start, 1), start, stop)
     return next(chunks, np.empty((0, height, width), np.uint8))

@@ -850,7 +850,7 @@ def _capture_frames(path: Path) -> Iterator[np.ndarray]:
             if not ok:
                 break
             decoded += 1
-            yield image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            yield video.gray(image)
         if decoded == 0:
             raise InputError(f"{path}: opened as a video but no frame decodes")
     finally:
@@ -906,13 +906,13 @@ def read_chunks(source: str | Path, chunk_frames: int = 256) -> Iterator[np.ndar
         yield from _batches(_capture_frames(path), chunk_frames)
 
 
-def _track_span(
-    directory: Path, start: int, stop: int, geometry: ScanGeometry, settings: TrackerSettings
+def _track_segment(
+    segment: video.Segment, geometry: ScanGeometry, settings: TrackerSettings
 ) -> pd.DataFrame:
-    """Per-frame values (pixels, before the temporal step) of video indices [start, stop) of a
-    camera folder: one worker's share of :func:`track_video`. Fewer rows than frames when a
-    frame does not decode (reading stops there)."""
-    chunks = video.read_chunks(directory, _CHUNK_FRAMES, start, stop, decode_threads=1)
+    """Per-frame values (pixels, before the temporal step) of one segment file of a camera
+    folder: one worker's share of :func:`track_video`. Fewer rows than frames when a frame
+    does not decode (reading stops there)."""
+    chunks = video.read_chunks([segment], _CHUNK_FRAMES, decode_threads=1)
     tables = [_measure(c, geometry, settings).per_frame for c in chunks]
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
 
@@ -929,34 +929,34 @@ def _worker_count(workers: int | None, n_spans: int) -> int:
     return max(1, min(int(workers), n_spans))
 
 
-def _track_spans(
-    directory: Path,
-    spans: list[tuple[int, int]],
+def _track_segments(
+    segments: list[video.Segment],
     geometry: ScanGeometry,
     settings: TrackerSettings,
     workers: int,
     bar: tqdm,
 ) -> list[pd.DataFrame] | None:
-    """:func:`_track_span` of every span in ``workers`` forked processes (fork: nothing of the
-    caller's script is run again, unlike spawn); None when the pool cannot run."""
+    """:func:`_track_segment` of every segment in ``workers`` forked processes (fork: nothing
+    of the caller's script is run again, unlike spawn); None when the pool cannot run."""
     results: dict[int, pd.DataFrame] = {}
     try:
         context = multiprocessing.get_context("fork")
         with ProcessPoolExecutor(workers, mp_context=context) as pool:
             futures = {
-                pool.submit(_track_span, directory, a, b, geometry, settings): a for a, b in spans
+                pool.submit(_track_segment, seg, geometry, settings): seg.start for seg in segments
             }
             for future in as_completed(futures):
                 results[futures[future]] = future.result()
                 bar.update(len(results[futures[future]]))
     except (BrokenProcessPool, OSError) as error:
-        log.warning("%s: parallel tracking failed (%s); tracking in this process", directory, error)
+        folder = segments[0].path.parent
+        log.warning("%s: parallel tracking failed (%s); tracking in this process", folder, error)
         return None
-    return [results[a] for a, _ in spans]
+    return [results[seg.start] for seg in segments]
 
 
 def _track_folder(
-    directory: Path,
+    segments: list[video.Segment],
     um_per_px: float,
     axis: Axis | Literal["auto"],
     roi: tuple[int, int, int, int] | None,
@@ -968,15 +968,15 @@ def _track_folder(
     """A camera folder tracked segment by segment in parallel; None to fall back to one
     process. Frames after one that does not decode are dropped, as in one process."""
     um_per_px = _check_scale(um_per_px)
-    spans = video.segment_spans(directory)
-    geometry = _geometry(video.load_frames(directory, 0, 1)[0], axis, roi, n_lines, settings)
-    tables = _track_spans(directory, spans, geometry, settings, workers, bar)
+    first = next(video.read_chunks(segments, 1, 0, 1))[0]
+    geometry = _geometry(first, axis, roi, n_lines, settings)
+    tables = _track_segments(segments, geometry, settings, workers, bar)
     if tables is None:
         return None
     kept = []
-    for (a, b), table in zip(spans, tables, strict=True):
+    for segment, table in zip(segments, tables, strict=True):
         kept.append(table)
-        if len(table) < b - a:
+        if len(table) < segment.n_frames:
             break
     return _finish(pd.concat(kept, ignore_index=True), um_per_px, settings)
 
@@ -1000,16 +1000,17 @@ def track_video(
     process such as a Dask worker; the result is the same table as with 1). ``progress``:
     show a tqdm bar (None: only when there is more than one chunk). Returns the table of
     :func:`track_frames`, frames numbered from 0 in video order."""
-    total = frame_count(source)
     folder = Path(source).is_dir()
-    if total == 0 and folder:
+    segments = video.segments(source) if folder else []
+    total = sum(s.n_frames for s in segments) if folder else frame_count(source)
+    if folder and total == 0:
         raise InputError(f"{source}: holds no readable frame (expected video_0000.avi, ...)")
-    n_workers = _worker_count(workers, len(video.segment_spans(source)) if folder else 1)
+    n_workers = _worker_count(workers, max(len(segments), 1))
     show = total > chunk_frames if progress is None else progress
     with tqdm(total=total or None, unit="frame", disable=not show, desc=Path(source).name) as bar:
         if n_workers > 1:
             tracked = _track_folder(
-                Path(source), um_per_px, axis, roi, n_lines, settings, n_workers, bar
+                segments, um_per_px, axis, roi, n_lines, settings, n_workers, bar
             )
             if tracked is not None:
                 return tracked

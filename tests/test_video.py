@@ -23,7 +23,7 @@ from elps.video import (
     read_chunks,
     read_frames,
     segment_path,
-    segment_spans,
+    segments,
 )
 
 # max |decoded - written| grey levels: HuffYUV stores limited-range yuv422p, Y800 and FFV1
@@ -100,7 +100,7 @@ def test_segment_boundaries_and_ranges(tmp_path):
         np.testing.assert_array_equal(load_frames(tmp_path, start, start + 1)[0], frames[start])
     assert load_frames(tmp_path, 18, 99).shape == (2, H, W)
     assert load_frames(tmp_path, 25).shape == (0, H, W)
-    assert segment_spans(tmp_path) == [(0, 7), (7, 14), (14, 20)]
+    assert [(s.start, s.stop) for s in segments(tmp_path)] == [(0, 7), (7, 14), (14, 20)]
     chunks = list(read_chunks(tmp_path, chunk_frames=6, start=2, stop=17))
     assert [len(c) for c in chunks] == [6, 6, 3]  # chunks run across segment files
     np.testing.assert_array_equal(np.concatenate(chunks), frames[2:17])
