@@ -2,7 +2,7 @@
 
 A backend owns the device: it reports one ``RigReading`` per tick, applies drive voltages
 and the valve command for the next tick, and can be put in a safe state (0 V, valve
-released). The simulated rig (``elps.acquisition.sim``) also reports ground truth and camera
+released). The simulated rig (``elps.acquisition.sim.backend``) also reports ground truth and camera
 frames; hardware backends report frames from their camera source.
 """
 
@@ -10,12 +10,40 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from elps.acquisition.camera import CameraFrame
-from elps.acquisition.rig import RigReading
 from elps.rundir import Column
+
+
+class RigReading(NamedTuple):
+    """What the device reports at one tick (rig units)."""
+
+    device_time_s: float
+    x1_mm: float
+    x2_mm: float
+    p1_cmH2O: float
+    p2_cmH2O: float
+    p1_counts: int
+    p2_counts: int
+    valve_on: bool
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One exposure: its frame counter, true and camera times (s), image (None if dropped).
+
+    A dropped frame's ``camera_time_s`` is the timestamp it would have carried; a real camera
+    reports nothing for it, so log only the frames that were not dropped.
+    """
+
+    frame_index: int
+    t_true_s: float
+    camera_time_s: float
+    image: np.ndarray | None
+    dropped: bool
 
 
 class Backend(ABC):

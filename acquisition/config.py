@@ -21,7 +21,7 @@ class _Section(BaseModel):
 class RigConfig(_Section):
     """Simulated rig: stages, syringes, valve, fluid path, sensors, DAC and device clock.
 
-    The hydraulic defaults are ``elps.acquisition.calibration.fit_rig`` fitted to the
+    The hydraulic defaults are ``elps.acquisition.sim.calibration.fit_rig`` fitted to the
     authors' identified model (servo gain held at 20 mm/s per V), rounded to 3 digits.
     """
 
@@ -79,7 +79,7 @@ class CameraConfig(_Section):
     ``source`` says what films: 'sim' (the simulated camera; only the sim backend has one, so
     a hardware run with 'sim' has no video), a camera's device index (0, 1, ...) or device
     path (/dev/video0), a stream URL (rtsp://...) or a video file replayed as a camera
-    (relative to the protocol file); see ``elps.acquisition.capture``. A live source is asked
+    (relative to the protocol file); see ``hardware.capture``. A live source is asked
     for ``fps``, ``width_px`` and ``height_px`` and stores what it delivers; ``um_per_px``,
     ``codec`` and ``segment_s`` apply to every source, the other fields to the simulated one.
     """

@@ -17,9 +17,14 @@ import numpy as np
 from tqdm import tqdm
 
 from elps.acquisition.backend import Backend
-from elps.acquisition.capture import FRAME_COLUMNS, CaptureThread, FrameRecorder, SimulatedSource
 from elps.acquisition.config import SafetyConfig
-from elps.acquisition.control import MovingAverage, MPCController
+from elps.acquisition.control.mpc import MovingAverage, MPCController
+from elps.acquisition.hardware.capture import (
+    FRAME_COLUMNS,
+    CaptureThread,
+    FrameRecorder,
+    SimulatedSource,
+)
 from elps.acquisition.protocol import References
 from elps.acquisition.valve import ValveLogic
 from elps.errors import RigFault
@@ -119,7 +124,7 @@ def run_protocol(
     progress : show a progress bar (stage, simulated time, real-time factor).
     command_delay_ticks : ticks before the backend applies a command (1 on the link backends);
         the controller then gets the references from step k+1+delay on and must account for
-        the delay itself (``elps.acquisition.delay.DelayCompensatedMPC``).
+        the delay itself (``elps.acquisition.control.delay.DelayCompensatedMPC``).
     capture : a live camera recorded in its own thread (hardware backends), started once
         the backend is open and stopped when the run ends; it never holds up a tick.
 

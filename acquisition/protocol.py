@@ -454,8 +454,11 @@ def _pressure_problems(protocol: Protocol) -> list[tuple[Loc, str]]:
                 f"|{label[:2]}| <= {bound:.4g} cmH2O ({why})"
                 for bound, why in (
                     (limit_cmH2O, "safety.pressure_limit_cmH2O"),
-                    (sensor_cmH2O, f"sensor range, rig.sensor_range_psi = "
-                                   f"{protocol.rig.sensor_range_psi:g} psi"),
+                    (
+                        sensor_cmH2O,
+                        f"sensor range, rig.sensor_range_psi = "
+                        f"{protocol.rig.sensor_range_psi:g} psi",
+                    ),
                 )
                 if abs(value) > bound
             ]

@@ -14,19 +14,25 @@ import numpy as np
 
 import elps
 from elps.acquisition.backend import Backend
-from elps.acquisition.capture import (
+from elps.acquisition.control.delay import CommandDelay, DelayCompensatedMPC
+from elps.acquisition.control.design import Design, design, load_gains
+from elps.acquisition.control.model import (
+    StateSpaceModel,
+    load_model,
+    model_to_dict,
+    reference_model_path,
+)
+from elps.acquisition.control.mpc import MPCController, MPCGains
+from elps.acquisition.hardware.capture import (
     FRAME_COLUMNS,
     CaptureThread,
     FrameRecorder,
     FrameSource,
     open_frame_source,
 )
-from elps.acquisition.control import MPCController, MPCGains
-from elps.acquisition.delay import CommandDelay, DelayCompensatedMPC
-from elps.acquisition.design import Design, design, load_gains
-from elps.acquisition.link import LinkBackend
+from elps.acquisition.hardware.link import LinkBackend
+from elps.acquisition.hardware.uno32 import Uno32Backend, Uno32Port, run_board_mpc
 from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
-from elps.acquisition.model import StateSpaceModel, load_model, model_to_dict, reference_model_path
 from elps.acquisition.protocol import (
     Protocol,
     References,
@@ -35,10 +41,9 @@ from elps.acquisition.protocol import (
     resolved_config,
 )
 from elps.acquisition.protocol import protocol_path as resolve_protocol_path
-from elps.acquisition.rig import leak_travel_mm, linear_model
-from elps.acquisition.sim import FRAME_READOUT_S, SimBackend
-from elps.acquisition.uno32 import Uno32Backend, Uno32Port, run_board_mpc
-from elps.acquisition.vessel import draw_vessel, poiseuille_resistance
+from elps.acquisition.sim.backend import FRAME_READOUT_S, SimBackend
+from elps.acquisition.sim.rig import leak_travel_mm, linear_model
+from elps.acquisition.sim.vessel import draw_vessel, poiseuille_resistance
 from elps.acquisition.waveforms import Table
 from elps.errors import InputError
 from elps.rundir import RunWriter
@@ -202,7 +207,7 @@ class SerialOptions:
     timeout_s : longest wait for the next line/sample during a run before it is a fault.
     start_timeout_s : longest wait for the handshake and the first tick.
     realtime_priority : link: run the control loop under SCHED_FIFO at this priority
-        (``elps.acquisition.scheduling``; needs the privilege); None: normal scheduling.
+        (``elps.acquisition.hardware.scheduling``; needs the privilege); None: normal scheduling.
     """
 
     port: str | None = None

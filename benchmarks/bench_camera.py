@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from elps.acquisition.camera import render_frame
 from elps.acquisition.config import CameraConfig
+from elps.acquisition.sim.camera import render_frame
 from elps.video import CODECS, VideoWriter, load_frames
 
 

@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from elps.acquisition.control import MPCController, design_authors
-from elps.acquisition.model import load_model, reference_model_path
+from elps.acquisition.control.model import load_model, reference_model_path
+from elps.acquisition.control.mpc import MPCController, design_authors
 
 LOOP_TS_S = 1 / 160
 HP = 5

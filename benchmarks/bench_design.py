@@ -20,9 +20,9 @@ import time
 import warnings
 from pathlib import Path
 
-from elps.acquisition.design import design, preview, save_gains
-from elps.acquisition.identification import excitation_run, identify_record, read_record
-from elps.acquisition.model import load_model, reference_model_path
+from elps.acquisition.control.design import design, preview, save_gains
+from elps.acquisition.control.model import load_model, reference_model_path
+from elps.acquisition.identification.workflow import excitation_run, identify_record, read_record
 from elps.acquisition.protocol import load_protocol, sample_protocol_path
 from elps.acquisition.session import resolve_model
 

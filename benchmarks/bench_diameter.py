@@ -7,7 +7,7 @@ Prints five tables:
    separately (a HuffYUV camera folder written by elps.video; the real multi-page TIFF), in
    frames per wall-clock second and per CPU second of the process (best of a few runs; on a
    shared machine the CPU rate moves less with other load);
-2. accuracy on simulated frames (elps.acquisition.camera.render_frame, known diameters)
+2. accuracy on simulated frames (elps.acquisition.sim.camera.render_frame, known diameters)
    across noise, blur and drift levels (the drift's full +-amplitude swept): outer / inner
    RMS error, bias and worst error, pixels, and the outer RMS error if the layers that
    :func:`outer_layer` (wrongly) finds on these frames were counted in;
@@ -44,8 +44,8 @@ import numpy as np
 import pandas as pd
 from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 
-from elps.acquisition.camera import edge_positions_px, render_frame
 from elps.acquisition.config import CameraConfig
+from elps.acquisition.sim.camera import edge_positions_px, render_frame
 from elps.processing.diameter import (
     LineEdges,
     detect_edges,

@@ -4,7 +4,7 @@ Acquires ``--duration-s`` (default 3600) of the validation experiment on the sim
 with a 640x480, 30 fps camera (``--codec``, default the raw gray Y800; no-flow and flow
 stages of 5 min in turn) and the leak resistance raised 4x (``--leak-factor``: with the
 default leak an hour at Pavg 3 cmH2O takes 18 mm of plunger travel and stops at the stroke
-interlock after about 45 min, see ``elps.acquisition.rig.leak_travel_mm``), then runs
+interlock after about 45 min, see ``elps.acquisition.sim.rig.leak_travel_mm``), then runs
 ``elps.process_run`` on it (diameter tracked from the video, windows, fits, tables and NetCDF
 written), each in a child process so that wall time and peak memory are its own. Prints the
 acquisition and processing rows, the processing without the diameter (read, sync, flow, fits)

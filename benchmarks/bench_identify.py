@@ -1,4 +1,4 @@
-"""Benchmark of system identification (elps.acquisition.identify).
+"""Benchmark of system identification (elps.acquisition.identification.estimator).
 
 1. Time to identify the rig's n = 6 model from 15 s of 300 Hz data (4500 samples, 2 inputs,
    2 outputs; the authors' model excited by the paper's RBS, ±0.6 V, 30 Hz band, plus
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from elps.acquisition.excitation import random_binary
-from elps.acquisition.identify import compare, identify
-from elps.acquisition.model import StateSpaceModel, load_model, reference_model_path
+from elps.acquisition.control.model import StateSpaceModel, load_model, reference_model_path
+from elps.acquisition.identification.estimator import compare, identify
+from elps.acquisition.identification.excitation import random_binary
 
 PEER_PYTHON = Path("/tmp/cmpvenv/bin/python")
 

@@ -39,13 +39,20 @@ import numpy as np
 import yaml
 
 import elps
-from elps.acquisition import link, session
-from elps.acquisition.camera import render_frame
-from elps.acquisition.capture import VideoFileSource
+from elps.acquisition import session
 from elps.acquisition.config import CameraConfig
-from elps.acquisition.link import STATUS_CMD_MISSED, STATUS_OVERRUN, Command, LinkBackend, Sample
+from elps.acquisition.hardware import link
+from elps.acquisition.hardware.capture import VideoFileSource
+from elps.acquisition.hardware.link import (
+    STATUS_CMD_MISSED,
+    STATUS_OVERRUN,
+    Command,
+    LinkBackend,
+    Sample,
+)
 from elps.acquisition.protocol import sample_protocol_path
 from elps.acquisition.session import SerialOptions, acquire
+from elps.acquisition.sim.camera import render_frame
 from elps.rundir import read_events
 from elps.video import VideoWriter, segment_path
 
@@ -56,7 +63,7 @@ FIFO_PRIORITY = 10
 
 EMULATOR = """
 import sys
-from elps.acquisition.emulator import LinkEmulator
+from elps.acquisition.hardware.emulator import LinkEmulator
 from elps.acquisition.protocol import load_protocol
 priority = int(sys.argv[3]) or None
 emulator = LinkEmulator(

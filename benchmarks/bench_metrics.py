@@ -30,7 +30,7 @@ from _common import protocol_variant  # noqa: E402
 from elps import open_run  # noqa: E402
 from elps.acquisition.config import VesselConfig  # noqa: E402
 from elps.acquisition.session import acquire  # noqa: E402
-from elps.acquisition.vessel import SimVessel, draw_vessel  # noqa: E402
+from elps.acquisition.sim.vessel import SimVessel, draw_vessel  # noqa: E402
 from elps.metrics.contractions import find_contractions, summarize_stages  # noqa: E402
 from elps.metrics.statistics import compare_stages  # noqa: E402
 from elps.runs import run_metadata  # noqa: E402

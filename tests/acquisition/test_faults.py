@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import elps
-from elps.acquisition.emulator import FAULT_KINDS, Fault, LinkEmulator, Uno32Emulator
+from elps.acquisition.hardware.emulator import FAULT_KINDS, Fault, LinkEmulator, Uno32Emulator
 from elps.acquisition.protocol import load_protocol
 from elps.acquisition.session import SerialOptions, acquire
 from elps.errors import InputError

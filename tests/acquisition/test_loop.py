@@ -13,8 +13,8 @@ import elps
 from elps.acquisition.config import RigConfig, SafetyConfig
 from elps.acquisition.loop import FLAG_INTERLOCK, check_interlocks
 from elps.acquisition.protocol import sample_protocol_path
-from elps.acquisition.rig import leak_travel_mm
 from elps.acquisition.session import SerialOptions, acquire
+from elps.acquisition.sim.rig import leak_travel_mm
 from elps.acquisition.valve import ValveLogic
 from elps.errors import InputError
 

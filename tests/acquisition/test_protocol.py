@@ -262,8 +262,11 @@ def test_unknown_keys_are_refused_everywhere_with_a_suggestion():
     assert_problem(err, 2, "seeed", "unknown key", "did you mean 'seed'", "expected one of: name")
     assert_problem(err, 3, "rig.plunger_area_mm", "did you mean 'plunger_area_mm2'")
     assert_problem(
-        err, 10, "stages[0].dP.components[0].frequncy_hz",
-        "did you mean 'frequency_hz'", "expected one of: amplitude, frequency_hz, phase_deg",
+        err,
+        10,
+        "stages[0].dP.components[0].frequncy_hz",
+        "did you mean 'frequency_hz'",
+        "expected one of: amplitude, frequency_hz, phase_deg",
     )
     assert_problem(err, 10, "stages[0].dP.components[0].frequency_hz", "required key missing")
     assert_problem(err, 12, "stages[0].notes", "did you mean 'note'")
@@ -331,7 +334,10 @@ def test_pressure_beyond_the_safety_limit_names_stage_sensor_and_time():
     )
     # P1 = 55 + dP/2 passes 60 cmH2O when dP > 10, i.e. after t = 7.5 s; worst at the last tick
     assert_problem(
-        err, 7, "stages[1]", "P1 = Pavg + dP/2 reaches 64.99 cmH2O at 9.994 s into the stage",
+        err,
+        7,
+        "stages[1]",
+        "P1 = Pavg + dP/2 reaches 64.99 cmH2O at 9.994 s into the stage",
         "expected |P1| <= 60 cmH2O (safety.pressure_limit_cmH2O)",
     )
     assert len(err.problems) == 1  # P2 = 55 - dP/2 stays within
@@ -350,7 +356,11 @@ def test_pressure_beyond_the_sensor_range():
     half_psi = 0.5 * CMH2O_PER_PSI
     for sensor in ("P1", "P2"):
         assert_problem(
-            err, 5, "stages[0]", f"{sensor} = Pavg", "reaches -40 cmH2O",
+            err,
+            5,
+            "stages[0]",
+            f"{sensor} = Pavg",
+            "reaches -40 cmH2O",
             f"expected |{sensor}| <= {half_psi:.4g} cmH2O (sensor range, rig.sensor_range_psi",
         )
 
@@ -377,15 +387,22 @@ def test_waveforms_faster_than_the_safety_limit_or_the_loop():
         """
     at_160 = refused(text.format(rate=160))  # limit: safety.max_waveform_hz = 5 Hz
     assert_problem(
-        at_160, 15, "stages[0].Pavg.fundamental_hz", "harmonic 4 at 6 Hz",
+        at_160,
+        15,
+        "stages[0].Pavg.fundamental_hz",
+        "harmonic 4 at 6 Hz",
         "expected components <= 5 Hz (safety.max_waveform_hz = 5 Hz, loop_rate_hz / 10 = 16 Hz)",
     )
     assert len(at_160.problems) == 1  # 4 Hz passes, the silent 40 Hz component does not count
 
     at_30 = refused(text.format(rate=30))  # limit: loop_rate_hz / 10 = 3 Hz
     assert_problem(
-        at_30, 10, "stages[0].dP.components[1].frequency_hz", "component at 4 Hz",
-        "faster than the loop can follow", "expected components <= 3 Hz",
+        at_30,
+        10,
+        "stages[0].dP.components[1].frequency_hz",
+        "component at 4 Hz",
+        "faster than the loop can follow",
+        "expected components <= 3 Hz",
     )
     assert len(at_30.problems) == 2
 
@@ -408,12 +425,19 @@ def test_fast_table_is_refused_by_its_spectrum(tmp_path):
     rows = "\n".join(f"{ti:.2f},{np.sin(2 * np.pi * 8 * ti):.5f}" for ti in t)
     (tmp_path / "fast.csv").write_text("t_s,dP\n" + rows + "\n")
     err = refused(
-        stages_yaml("  - name: a\n    duration_s: 10\n"
-                    "    dP: {type: table, file: fast.csv, value_column: dP}\n    Pavg: 3\n"),
+        stages_yaml(
+            "  - name: a\n    duration_s: 10\n"
+            "    dP: {type: table, file: fast.csv, value_column: dP}\n    Pavg: 3\n"
+        ),
         base_dir=tmp_path,
     )
-    assert_problem(err, 5, "stages[0].dP.file", "fast.csv has 1 % of its spectral energy above 8",
-                   "expected components <= 5 Hz")
+    assert_problem(
+        err,
+        5,
+        "stages[0].dP.file",
+        "fast.csv has 1 % of its spectral energy above 8",
+        "expected components <= 5 Hz",
+    )
 
 
 @pytest.mark.parametrize(
@@ -431,8 +455,10 @@ def test_table_problems_name_the_csv_file_and_row(tmp_path, csv_text, expected):
         (tmp_path / "sub" / "p.csv").write_text(csv_text)
     protocol_file = tmp_path / "protocol.yaml"
     protocol_file.write_text(
-        stages_yaml("  - name: a\n    duration_s: 3\n"
-                    "    dP: {type: table, file: sub/p.csv, value_column: dP}\n    Pavg: 3\n")
+        stages_yaml(
+            "  - name: a\n    duration_s: 3\n"
+            "    dP: {type: table, file: sub/p.csv, value_column: dP}\n    Pavg: 3\n"
+        )
     )
     with pytest.raises(ProtocolError) as info:
         load_protocol(protocol_file)
@@ -466,8 +492,10 @@ def test_stage_names_are_unique_and_stages_last_at_least_a_tick():
 
 
 def test_duplicate_keys_are_refused():
-    err = refused("name: t\nstages:\n  - name: a\n    duration_s: 1\n    duration_s: 2\n"
-                  "    dP: 0\n    Pavg: 3\n")
+    err = refused(
+        "name: t\nstages:\n  - name: a\n    duration_s: 1\n    duration_s: 2\n"
+        "    dP: 0\n    Pavg: 3\n"
+    )
     assert_problem(err, 5, "stages[0].duration_s", "given again (first at line 4)")
 
 

@@ -134,8 +134,10 @@ def test_harmonics_need_one_phase_per_amplitude():
     [
         ({"type": "step", "before": 0, "after": 1, "at_s": -1}, "at_s"),
         ({"type": "constant", "value": float("nan")}, "value"),
-        ({"type": "harmonics", "fundamental_hz": 0, "amplitudes": [1], "phases_deg": [0]},
-         "fundamental_hz"),
+        (
+            {"type": "harmonics", "fundamental_hz": 0, "amplitudes": [1], "phases_deg": [0]},
+            "fundamental_hz",
+        ),
         ({"type": "sines", "components": []}, "components"),
         ({"type": "sines", "components": [{"amplitude": 1, "frequency_hz": -1}]}, "frequency_hz"),
         ({"type": "ramp", "start": 0, "end": 1, "end_s": 2, "slope": 1}, "slope"),

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from elps.acquisition.config import VesselConfig
-from elps.acquisition.vessel import SimVessel, draw_vessel
+from elps.acquisition.sim.vessel import SimVessel, draw_vessel
 from elps.errors import InputError
 from elps.metrics.contractions import (
     COLUMNS,

@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from elps.acquisition.camera import edge_positions_px, render_frame
 from elps.acquisition.config import CameraConfig
+from elps.acquisition.sim.camera import edge_positions_px, render_frame
 from elps.errors import InputError
 from elps.processing import diameter
 from elps.processing.diameter import (

@@ -1,0 +1,7 @@
+"""``python -m elps.cli COMMAND ...``."""
+
+import sys
+
+from elps.cli import main
+
+sys.exit(main())

@@ -1,0 +1,109 @@
+"""``elps-acquire``: run a protocol on the rig or the simulated rig, write a run directory."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+
+from elps.cli.arguments import RT_PRIORITY_RANGE, int_in, sigterm_as_interrupt
+from elps.errors import InputError
+
+
+def acquire_main(argv: Sequence[str] | None = None) -> int:
+    """``elps-acquire PROTOCOL.yaml [--backend sim] [--out DIR] [--seed N] [--realtime]
+    [--rt-priority N]``."""
+    parser = argparse.ArgumentParser(
+        prog="elps-acquire",
+        description="Run a protocol on the rig (or the simulated rig) and write a run directory.",
+    )
+    parser.add_argument("protocol", help="protocol YAML file (see docs/protocols.md)")
+    parser.add_argument(
+        "--backend",
+        choices=["sim", "uno32", "link"],
+        default=None,
+        help="rig backend (default: the protocol's, normally sim)",
+    )
+    parser.add_argument(
+        "--port", default=None, help="serial device of the uno32/link rig, e.g. /dev/ttyUSB0"
+    )
+    parser.add_argument(
+        "--uno32-mode",
+        choices=["c", "i", "d"],
+        default="c",
+        help="uno32 firmware mode: c = MPC on the board (default), i/d = MPC on the host",
+    )
+    parser.add_argument(
+        "--reset-wait-s",
+        type=float,
+        default=7.0,
+        help="uno32: wait after opening the port while the board resets (default 7)",
+    )
+    parser.add_argument(
+        "--timeout-s",
+        type=float,
+        default=0.2,
+        help="uno32/link: longest wait for the next line/sample before it is a fault",
+    )
+    parser.add_argument(
+        "--out", default=None, help="run directory to create (default: runs/<timestamp>_<name>)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=None, help="vessel and noise seed (default: the protocol's)"
+    )
+    parser.add_argument(
+        "--realtime", action="store_true", help="pace the simulation to the wall clock"
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int_in(*RT_PRIORITY_RANGE, "a SCHED_FIFO priority"),
+        default=None,
+        metavar="N",
+        help="link backend only: run the control loop under SCHED_FIFO at priority N (1..99). "
+        "Needs root, CAP_SYS_NICE or an rtprio limit; without them a warning is logged and the "
+        "run goes on in the normal scheduling class (default: normal class)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    signal.signal(signal.SIGTERM, sigterm_as_interrupt)
+    logging.getLogger("elps.acquisition.hardware.uno32").setLevel(
+        logging.INFO
+    )  # board status lines
+    from elps.acquisition.protocol import load_protocol, protocol_path
+    from elps.acquisition.session import SerialOptions, acquire
+
+    try:
+        if args.rt_priority is not None:
+            backend = args.backend or load_protocol(protocol_path(args.protocol)).backend
+            if backend != "link":
+                given = "--backend" if args.backend else "the protocol's backend"
+                parser.error(
+                    "argument --rt-priority: expected the link backend (only it runs its "
+                    f"control loop under SCHED_FIFO), but {given} is {backend}"
+                )
+        result = acquire(
+            args.protocol,
+            args.out,
+            seed=args.seed,
+            backend=args.backend,
+            realtime=args.realtime,
+            progress=not args.quiet,
+            serial_options=SerialOptions(
+                port=args.port,
+                uno32_mode=args.uno32_mode,
+                reset_wait_s=args.reset_wait_s,
+                timeout_s=args.timeout_s,
+                realtime_priority=args.rt_priority,
+            ),
+        )
+    except InputError as exc:
+        print(f"elps-acquire: {exc}", file=sys.stderr)
+        return 2
+    outcome = result.outcome
+    if outcome.status != "completed":
+        print(f"elps-acquire: run {outcome.status}: {outcome.reason}", file=sys.stderr)
+    print(result.run_dir)
+    return 0 if outcome.status == "completed" else 1

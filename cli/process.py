@@ -1,0 +1,97 @@
+"""``elps-process``: process runs and write their reports (and a cohort report)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+from elps.errors import InputError
+
+
+def process_main(argv: Sequence[str] | None = None) -> int:
+    """``elps-process RUN_DIR [RUN_DIR ...] [--window-s 5] [--diameter auto]
+    [--scheduler ADDRESS] [--cohort-out DIR] [--quiet]``.
+
+    Processes the runs (docs/processing.md) and writes each one's report (``report.html``,
+    ``report.pdf``) into its ``processed/`` folder; several runs in parallel on a Dask
+    LocalCluster, or on the cluster at ``--scheduler`` (``serial``: one after the other),
+    and then a cohort report (docs/reports.md). Prints each run's ``processed/`` folder, then
+    the cohort folder. Returns 0 when every run was processed, 2 when any could not be (the
+    others still are).
+    """
+    parser = argparse.ArgumentParser(
+        prog="elps-process",
+        description="Synchronise, track diameter, compute windowed flow and shear stress and "
+        "trend fits; writes RUN_DIR/processed/ with report.html and report.pdf, and a cohort "
+        "report for several runs.",
+    )
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories")
+    parser.add_argument(
+        "--window-s", type=float, default=5.0, help="window length for Eq. 9, s (default 5)"
+    )
+    parser.add_argument(
+        "--diameter",
+        choices=["auto", "video", "truth", "none"],
+        default="auto",
+        help="diameter source (default auto: the video, else the simulator's truth)",
+    )
+    parser.add_argument(
+        "--no-compliance-correction",
+        action="store_true",
+        help="Q_mean is Eq. 9 alone (no correction for the compliances' storage)",
+    )
+    parser.add_argument(
+        "--womersley-hz",
+        type=float,
+        default=None,
+        metavar="F",
+        help="frequency of the Womersley number, Hz (default: the diameter's dominant "
+        "frequency, the vessel's pumping; runs under 100 s have none, and Wo is then empty)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Dask scheduler of an existing cluster, e.g. tcp://host:8786; 'serial' for no "
+        "Dask (default: a local cluster when there are several runs)",
+    )
+    parser.add_argument(
+        "--cohort-out",
+        default=None,
+        metavar="DIR",
+        help="folder of the cohort report (default: cohort/ under the runs' common parent)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from elps.reports.cohort import write_runs_cohort
+    from elps.reports.parallel import process_runs
+
+    options = {
+        "window_s": args.window_s,
+        "diameter": args.diameter,
+        "compliance_correction": not args.no_compliance_correction,
+        "womersley_frequency_hz": args.womersley_hz,
+    }
+    try:
+        results = process_runs(
+            args.run_dirs, scheduler=args.scheduler, progress=not args.quiet, **options
+        )
+    except InputError as exc:
+        print(f"elps-process: {exc}", file=sys.stderr)
+        return 2
+    code = 0
+    done = []
+    for run_dir, result in zip(args.run_dirs, results, strict=True):
+        if isinstance(result, InputError):
+            print(f"elps-process: {result}", file=sys.stderr)
+            code = 2
+            continue
+        done.append(result)
+        print(f"{run_dir.rstrip('/')}/{result.processed_dir.name}/report.html")
+    if len(done) >= 2:
+        cohort = write_runs_cohort(done, args.cohort_out)
+        print(cohort.out_dir / "cohort_report.html")
+    return code

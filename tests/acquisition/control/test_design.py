@@ -1,0 +1,233 @@
+"""Controller design (elps-design): gains.json, the C header, gains in runs, the preview."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import small_protocol
+
+import elps
+from elps.acquisition.control.c_header import MATRICES, parse_header
+from elps.acquisition.control.design import (
+    design,
+    load_gains,
+    preview,
+    read_weights,
+    save_gains,
+    write_gains_header,
+)
+from elps.acquisition.control.model import load_model, reference_model_path
+from elps.acquisition.control.mpc import (
+    AUTHORS_KALMAN_QN,
+    AUTHORS_KALMAN_RN,
+    design_authors,
+    design_mpc,
+    kalman_predictor_gain,
+)
+from elps.acquisition.session import acquire
+from elps.cli import design_main
+from elps.errors import InputError
+
+RATE_HZ = 160.0
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return load_model(reference_model_path())
+
+
+@pytest.fixture(scope="module")
+def loop_design(reference):
+    return design(reference, rate_hz=RATE_HZ)
+
+
+def test_defaults_are_the_authors_design_at_the_loop_rate(reference, loop_design):
+    loop_model = reference.resample(1 / RATE_HZ)
+    gains, L = design_authors(loop_model)
+    assert loop_design.rate_hz == pytest.approx(RATE_HZ)
+    np.testing.assert_array_equal(loop_design.model.G, loop_model.G)
+    np.testing.assert_array_equal(loop_design.gains.K1, gains.K1)
+    np.testing.assert_array_equal(loop_design.L, L)
+    assert loop_design.Hp == 5
+    # the model's own rate when no rate is given: the authors' 300 Hz design
+    own = design(reference)
+    assert own.rate_hz == pytest.approx(300.0)
+    np.testing.assert_array_equal(own.gains.K1, design_authors(reference)[0].K1)
+
+
+def test_weights_and_kalman_settings_are_applied(reference):
+    q = [[1.0, 2.0]] * 5
+    r = [[0.5, 0.25]] * 5
+    d = design(reference, weights={"Q_diagonal": q, "R_diagonal": r}, kalman=(0.1, [1e-3, 2e-3]))
+    expected = design_mpc(reference, 5, [np.diag(v) for v in q], [np.diag(v) for v in r])
+    np.testing.assert_allclose(d.gains.K1, expected.K1, rtol=1e-12)
+    L = kalman_predictor_gain(reference, 0.1 * np.eye(2), np.diag([1e-3, 2e-3]))
+    np.testing.assert_allclose(d.L, L, rtol=1e-12)
+    # the authors' ramp rule read from the model's own JSON settings
+    spec = {
+        "Q_diagonal_ramps": {"a": {"first": 2.0, "last": 2.0}, "b": {"first": 1.0, "last": 1.0}}
+    }
+    own = design(replace(reference, meta={"mpc_design_used_by_authors": spec}))
+    np.testing.assert_allclose(own.gains.Q, np.diag([2.0, 1.0] * 5))
+    np.testing.assert_array_equal(design(reference).gains.Q, design_authors(reference)[0].Q)
+
+
+@pytest.mark.parametrize(
+    "weights",
+    [
+        {"Q_diagonal": [[1.0, 1.0]] * 4},
+        {"Q": np.eye(10)},
+        {"R_diagonal_ramps": {}},
+        {"Hp": 3, "Q_diagonal_ramps": {"a": {"first": 1, "last": 1}}},
+        [1.0],
+    ],
+)
+def test_bad_weights_are_refused(reference, weights):
+    with pytest.raises(InputError, match="weights"):
+        design(reference, weights=weights)
+
+
+def test_weights_file_with_kalman(reference, tmp_path):
+    path = tmp_path / "w.yaml"
+    path.write_text("Q_diagonal: [[1, 1], [1, 1], [1, 1], [1, 1], [1, 1]]\nkalman_Qn: 0.5\n")
+    weights, kalman = read_weights(path)
+    d = design(reference, weights=weights, kalman=kalman)
+    np.testing.assert_array_equal(d.Qn, 0.5 * np.eye(2))
+    np.testing.assert_array_equal(d.Rn, AUTHORS_KALMAN_RN)
+    assert not np.array_equal(d.Qn, AUTHORS_KALMAN_QN)
+    (tmp_path / "bad.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(InputError, match="bad.yaml"):
+        read_weights(tmp_path / "bad.yaml")
+
+
+def test_gains_json_round_trip(loop_design, tmp_path):
+    path = save_gains(loop_design, tmp_path / "gains.json")
+    data = json.loads(path.read_text())
+    for key in ("Kca", "Kcab", "K1", "L", "model", "Hp", "Q", "R", "rate_hz"):
+        assert key in data
+    back = load_gains(path)
+    assert back.Hp == loop_design.Hp and back.rate_hz == loop_design.rate_hz
+    for name in ("Kca", "Kcab", "K", "K1", "Q", "R"):
+        np.testing.assert_array_equal(getattr(back.gains, name), getattr(loop_design.gains, name))
+    for name in ("G", "H", "C", "D"):
+        np.testing.assert_array_equal(getattr(back.model, name), getattr(loop_design.model, name))
+    np.testing.assert_array_equal(back.L, loop_design.L)
+    np.testing.assert_array_equal(back.Qn, loop_design.Qn)
+    np.testing.assert_array_equal(back.Rn, loop_design.Rn)
+
+
+def test_header_parses_back_to_the_same_float32_values(loop_design, tmp_path):
+    path = write_gains_header(loop_design, tmp_path / "elps_gains.h", "model.json")
+    parsed = parse_header(path.read_text())
+    firmware = loop_design.firmware()
+    assert parsed.Hp == 5 and (parsed.n, parsed.m, parsed.p) == (6, 2, 2)
+    for name in MATRICES:
+        expected = getattr(firmware, name).astype(np.float32)
+        np.testing.assert_array_equal(getattr(parsed, name).astype(np.float32), expected)
+        # 9 significant digits: the nearest float32 is the designed one, within float32 rounding
+        np.testing.assert_allclose(getattr(parsed, name), getattr(firmware, name), rtol=6e-8)
+
+
+def _edit(path, tmp_path, **changes):
+    data = json.loads(path.read_text())
+    for key, value in changes.items():
+        data[key] = value(data[key]) if callable(value) else value
+    out = tmp_path / "edited.json"
+    out.write_text(json.dumps(data))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"Hp": 4}, "Kca: expected shape"),
+        ({"Hp": 0}, "Hp: expected a positive integer"),
+        ({"rate_hz": 300.0}, "rate_hz = 300.0 does not match"),
+        ({"K1": lambda a: a[:1]}, r"K1: expected shape \(2, 10\)"),
+        ({"L": lambda a: [row[:1] for row in a]}, r"L: expected shape \(6, 2\)"),
+        ({"Kca": lambda a: [[2 * v for v in row] for row in a]}, "Kca does not follow"),
+        ({"K1": lambda a: [[2 * v for v in row] for row in a]}, "K1 is not the first"),
+        ({"format": "other"}, "not a gains file"),
+        ({"Q": lambda a: [[float("nan")] * len(a)] * len(a)}, "Q: holds NaN"),
+    ],
+)
+def test_bad_gains_files_are_refused(loop_design, tmp_path, changes, message):
+    path = save_gains(loop_design, tmp_path / "gains.json")
+    with pytest.raises(InputError, match=message):
+        load_gains(_edit(path, tmp_path, **changes))
+
+
+def test_gains_file_not_json_names_the_file(tmp_path):
+    (tmp_path / "gains.json").write_text("{")
+    with pytest.raises(InputError, match="gains.json: line 1"):
+        load_gains(tmp_path / "gains.json")
+
+
+def test_loaded_gains_reproduce_the_designed_run_exactly(
+    reference, loop_design, write_protocol, tmp_path
+):
+    stage = {
+        "name": "s",
+        "duration_s": 2,
+        "dP": {"type": "step", "before": 0, "after": 1, "at_s": 0.5},
+        "Pavg": 3,
+    }
+    gains = save_gains(loop_design, tmp_path / "gains.json")
+    designed = write_protocol(
+        small_protocol(stage, controller={"model": str(reference_model_path())}), "a.yaml"
+    )
+    loaded = write_protocol(small_protocol(stage, controller={"gains": "gains.json"}), "b.yaml")
+    a = elps.open_run(acquire(designed, tmp_path / "a", progress=False).run_dir)
+    b = elps.open_run(acquire(loaded, tmp_path / "b", progress=False).run_dir)
+    for name in ("dP", "Pavg", "u1", "u2", "x1", "x2", "true_dP"):
+        np.testing.assert_array_equal(a[name].values, b[name].values)
+    meta = json.loads((tmp_path / "b" / "metadata.json").read_text())
+    assert meta["gains"]["file"] == str(gains.resolve())
+    np.testing.assert_array_equal(meta["gains"]["K1"], loop_design.gains.K1)
+
+
+def test_runs_refuse_gains_for_another_rate_or_horizon(reference, write_protocol, tmp_path):
+    save_gains(design(reference), tmp_path / "g300.json")
+    save_gains(design(reference, rate_hz=RATE_HZ, Hp=4), tmp_path / "g4.json")
+    rate = write_protocol(small_protocol(controller={"gains": "g300.json"}), "r.yaml")
+    with pytest.raises(InputError, match=r"300 Hz but the protocol's loop_rate_hz is 160"):
+        acquire(rate, tmp_path / "r", progress=False)
+    horizon = write_protocol(small_protocol(controller={"gains": "g4.json"}), "h.yaml")
+    with pytest.raises(InputError, match="Hp = 4 but the protocol's controller.Hp is 5"):
+        acquire(horizon, tmp_path / "h", progress=False)
+    assert not (tmp_path / "r").exists() and not (tmp_path / "h").exists()
+
+
+def test_preview_tracks_a_step_on_the_simulator(reference, write_protocol, tmp_path):
+    rig_like = design(reference, rate_hz=RATE_HZ)
+    gains = save_gains(rig_like, tmp_path / "gains.json")
+    protocol = write_protocol(small_protocol(), "p.yaml")
+    result = preview(gains, protocol, tmp_path / "run")
+    ds = elps.open_run(result.run_dir)
+    assert ds.attrs["loop_rate_hz"] == RATE_HZ and "true_dP" in ds
+    settled = ds.time.values >= 1.0
+    err = (ds.true_dP - ds.dP_ref).values[settled]
+    assert result.rms_dP_cmH2O == pytest.approx(np.sqrt(np.mean(err**2)))
+    # the reference model's slow leak mode leaves dP about 0.2 cmH2O low (session.py)
+    assert 0.05 < result.rms_dP_cmH2O < 0.4
+    assert result.rms_Pavg_cmH2O < 0.3
+
+
+def test_cli_writes_its_files(write_protocol, tmp_path, capsys):
+    protocol = write_protocol(small_protocol(), "p.yaml")
+    out = tmp_path / "design"
+    code = design_main(
+        ["reference", "--rate", "160", "--out", str(out), "--protocol", str(protocol)]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out.splitlines()
+    for name in ("gains.json", "elps_gains.h", "preview.png"):
+        assert (out / name).stat().st_size > 0
+        assert str(out / name) in printed
+    assert load_gains(out / "gains.json").rate_hz == RATE_HZ
+    assert parse_header((out / "elps_gains.h").read_text()).Hp == 5
+    assert design_main([str(tmp_path / "missing.json"), "--out", str(out)]) == 2
+    assert "missing.json" in capsys.readouterr().err

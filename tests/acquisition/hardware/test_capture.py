@@ -1,0 +1,277 @@
+"""Camera capture: replay and OpenCV sources, frame counters and drops, the recorder, the
+capture thread beside the control loop, and video in serial runs end to end."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import elps
+from elps.acquisition.backend import CameraFrame
+from elps.acquisition.config import CameraConfig
+from elps.acquisition.hardware import capture as capture_module
+from elps.acquisition.hardware.capture import (
+    FRAME_COLUMNS,
+    FrameCounter,
+    FrameRecorder,
+    OpenCVSource,
+    VideoFileSource,
+    frame_step,
+    open_frame_source,
+)
+from elps.acquisition.hardware.emulator import LinkEmulator, Uno32Emulator
+from elps.acquisition.protocol import load_protocol
+from elps.acquisition.session import SerialOptions, acquire
+from elps.errors import InputError
+from elps.rundir import TableWriter, read_table
+from elps.video import VideoWriter, count_frames, load_frames, segment_path
+
+W, H = 64, 48
+
+
+def clip_frames(n: int) -> np.ndarray:
+    """n distinct (H, W) uint8 frames (a ramp that shifts by 7 grey levels a frame)."""
+    ramp = np.arange(W)[None, :] + 3 * np.arange(H)[:, None]
+    return np.stack([(ramp + 7 * i) % 256 for i in range(n)]).astype(np.uint8)
+
+
+@pytest.fixture
+def clip(tmp_path):
+    """A 60-frame lossless (FFV1) clip at 100 fps; returns (path, frames)."""
+    frames = clip_frames(60)
+    with VideoWriter(tmp_path / "clip", 100.0, W, H, "FFV1", queue_frames=64) as writer:
+        for frame in frames:
+            writer.write(frame, wait=True)
+    return segment_path(tmp_path / "clip", 0), frames
+
+
+def test_frame_step_counts_whole_periods():
+    T = 1 / 30
+    assert [frame_step(k * T, T) for k in (0.2, 1.0, 1.49, 1.51, 3.0)] == [1, 1, 1, 2, 3]
+
+
+def test_frame_counter_turns_timestamp_gaps_into_counter_gaps():
+    """Frames 3, 6, 7 and 8 never came; timestamps jitter by up to 0.3 period."""
+    T = 1 / 30
+    exposures = [0, 1, 2, 4, 5, 9, 10]
+    jitter = [0.0, 0.3, -0.3, 0.25, -0.2, 0.3, -0.3]
+    counter = FrameCounter(T)
+    assert [counter.index((k + j) * T) for k, j in zip(exposures, jitter, strict=True)] == (
+        exposures
+    )
+
+
+def test_replay_gives_the_files_frames_on_its_timeline(clip):
+    path, frames = clip
+    source = VideoFileSource(path)
+    assert (source.fps, source.width_px, source.height_px) == (100.0, W, H)
+    got = []
+    t_start = time.monotonic()
+    while (item := source.read()) is not None:
+        got.append(item)
+    source.close()
+    index = [f.frame_index for f, _ in got]  # all of them unless the machine stalls
+    assert index[0] == 0 and index[-1] == len(frames) - 1 and np.all(np.diff(index) > 0)
+    for frame, _ in got:
+        np.testing.assert_array_equal(frame.image, frames[frame.frame_index])
+        assert frame.camera_time_s == frame.frame_index / 100.0
+    host = np.array([t for _, t in got])
+    assert np.all(np.diff(host) > 0)
+    # paced like the camera: no frame reaches the host before its time
+    assert np.all(host - t_start >= np.array(index) / 100.0)
+
+
+def test_replay_skips_the_frames_a_slow_reader_missed(clip):
+    path, frames = clip
+    source = VideoFileSource(path)
+    first, _ = source.read()
+    time.sleep(0.055)  # 5.5 periods at 100 fps
+    later, _ = source.read()
+    source.close()
+    assert first.frame_index == 0 and later.frame_index >= 5
+    np.testing.assert_array_equal(later.image, frames[later.frame_index])
+    assert later.camera_time_s == later.frame_index / 100.0
+
+
+def test_looped_replay_runs_on_like_a_camera(clip):
+    path, frames = clip
+    source = VideoFileSource(path, fps=1000.0, loop=True)
+    got = [source.read()[0] for _ in range(150)]
+    source.close()
+    index = np.array([f.frame_index for f in got])
+    assert np.all(np.diff(index) > 0) and index[-1] >= 149
+    for frame in got:
+        np.testing.assert_array_equal(frame.image, frames[frame.frame_index % len(frames)])
+
+
+def test_opencv_source_reads_a_stream_url_in_gray_with_its_timestamps(clip):
+    """A file:// URL goes through OpenCV like a network stream; opening reads two frames."""
+    path, frames = clip
+    source = open_frame_source(CameraConfig(source=f"file://{path}"))
+    assert isinstance(source, OpenCVSource) and source.stamped_by_camera
+    assert (source.fps, source.width_px, source.height_px) == (100.0, W, H)
+    got = [source.read()[0] for _ in range(5)]
+    source.close()
+    for k, frame in enumerate(got):
+        np.testing.assert_array_equal(frame.image, frames[k + 2])
+        assert frame.frame_index == k
+        assert frame.camera_time_s == pytest.approx((k + 2) / 100.0)
+
+
+def test_camera_source_specs(clip, tmp_path):
+    path, _ = clip
+    source = open_frame_source(CameraConfig(source="clip/video_0000.avi"), base_dir=tmp_path)
+    assert isinstance(source, VideoFileSource) and source.path == path
+    source.close()
+    with pytest.raises(InputError, match="camera.source 'missing.avi': no such video file"):
+        open_frame_source(CameraConfig(source="missing.avi"), base_dir=tmp_path)
+    with pytest.raises(InputError, match="camera.source 'sim'"):
+        open_frame_source(CameraConfig())
+    with pytest.raises(InputError, match="camera.source 57: OpenCV cannot open"):
+        open_frame_source(CameraConfig(source=57))
+
+
+def _recorder(tmp_path, width=W, height=H, queue_frames=64):
+    video = VideoWriter(tmp_path / "camera", 30.0, width, height, "FFV1", queue_frames=queue_frames)
+    table = TableWriter(tmp_path / "camera" / "frames", FRAME_COLUMNS, "camera frame times")
+    return FrameRecorder(video, table), table
+
+
+def test_recorder_logs_the_stored_frames_and_counts_the_missing_ones(tmp_path):
+    recorder, table = _recorder(tmp_path)
+    frames = clip_frames(10)
+    delivered = [0, 1, 2, 5, 6, 9]  # the camera lost 3, 4, 7 and 8
+    for k in delivered:
+        frame = CameraFrame(k, float("nan"), k / 30, frames[k], False)
+        assert recorder.record(frame, 0.5 + k / 30) == delivered.index(k)
+    recorder.close()
+    table.close()
+    assert (recorder.stored, recorder.dropped_frames) == (6, 4)
+    rows, _ = read_table(tmp_path / "camera" / "frames")
+    np.testing.assert_array_equal(rows["frame_index"], delivered)
+    np.testing.assert_array_equal(rows["video_index"], np.arange(6))
+    np.testing.assert_allclose(rows["t_host_s"], 0.5 + np.array(delivered) / 30)
+    np.testing.assert_array_equal(load_frames(tmp_path / "camera"), frames[delivered])
+
+
+def test_a_slow_encoder_costs_frames_not_waiting(tmp_path):
+    """A burst far beyond what the encoder's one-frame queue takes: the frames it refuses are
+    counted as dropped and leave no row, and every row's frame is in the video."""
+    recorder, table = _recorder(tmp_path, 640, 480, queue_frames=1)
+    image = np.random.default_rng(0).integers(0, 256, (480, 640), dtype=np.uint8)
+    refused = sum(
+        recorder.record(CameraFrame(k, float("nan"), k / 30, image, False), k / 30) is None
+        for k in range(100)
+    )
+    recorder.close()
+    table.close()
+    assert refused > 0
+    assert recorder.stored == 100 - refused and recorder.dropped_frames == refused
+    rows, _ = read_table(tmp_path / "camera" / "frames")
+    assert len(rows) == recorder.stored == count_frames(tmp_path / "camera")
+    np.testing.assert_array_equal(rows["video_index"], np.arange(len(rows)))
+
+
+def _protocol(write_protocol, camera: dict) -> object:
+    return write_protocol(
+        {
+            "name": "camera",
+            "seed": 4,
+            "camera": {"enabled": True, "codec": "FFV1", **camera},
+            "controller": {"model": "rig"},
+            "stages": [{"name": "flow", "duration_s": 2, "dP": 1.0, "Pavg": 3}],
+        }
+    )
+
+
+def _serial_run(backend, path, out, **options):
+    if backend == "link":
+        emulator = LinkEmulator(load_protocol(path))
+    else:
+        emulator = Uno32Emulator(load_protocol(path), start_delay_s=0)
+    thread = emulator.start()
+    opts = SerialOptions(port=emulator.port, reset_wait_s=0.3, **options)
+    try:
+        return acquire(path, out, backend=backend, serial_options=opts, progress=False)
+    finally:
+        emulator.stop()
+        thread.join(2)
+
+
+@pytest.mark.parametrize("backend", ["link", "uno32"])
+def test_serial_run_with_a_replay_camera_stores_video_and_frame_times(
+    write_protocol, tmp_path, clip, backend
+):
+    path, frames = clip
+    protocol = _protocol(write_protocol, {"source": "clip/video_0000.avi", "um_per_px": 2.5})
+    run = _serial_run(backend, protocol, tmp_path / "run")
+    assert run.outcome.status == "completed"
+    rows, units = read_table(run.run_dir / "camera" / "frames")
+    assert units["t_host_s"] == "s" and len(rows) >= 5
+    assert run.outcome.frames == len(rows) == count_frames(run.run_dir / "camera")
+    index = rows["frame_index"].to_numpy().astype(int)
+    assert np.all(np.diff(index) > 0) and np.all(np.diff(rows["t_host_s"]) > 0)
+    assert run.outcome.dropped_frames == index[-1] + 1 - len(rows)
+    np.testing.assert_array_equal(rows["video_index"], np.arange(len(rows)))
+    np.testing.assert_array_equal(rows["t_camera_s"], index / 100.0)
+    np.testing.assert_array_equal(load_frames(run.run_dir / "camera"), frames[index])
+    ds = elps.open_run(run.run_dir)
+    # frames are on the control stream's clock: they come while the ticks come
+    assert ds.time.values[0] - 0.5 < rows["t_host_s"].iloc[0] < ds.time.values[-1]
+    meta = json.loads((run.run_dir / "metadata.json").read_text())
+    camera = meta["camera"]
+    assert (camera["fps"], camera["width_px"], camera["height_px"]) == (100.0, W, H)
+    assert camera["um_per_px"] == 2.5 and camera["source"] == "clip/video_0000.avi"
+    assert meta["frames"] == len(rows) and meta["dropped_frames"] == run.outcome.dropped_frames
+
+
+class BlockedCamera:
+    """A camera whose read never returns until released (a hung driver)."""
+
+    fps, width_px, height_px = 30.0, W, H
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.closed = False
+
+    def read(self):
+        self.release.wait()
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_a_hung_camera_does_not_hold_up_the_control_loop(
+    write_protocol, tmp_path, clip, monkeypatch, caplog
+):
+    camera = BlockedCamera()
+    monkeypatch.setattr(elps.acquisition.session, "open_frame_source", lambda *a: camera)
+    monkeypatch.setattr(capture_module, "STOP_TIMEOUT_S", 0.1)
+    protocol = _protocol(write_protocol, {"source": "any"})
+    with caplog.at_level(logging.WARNING):
+        run = _serial_run("link", protocol, tmp_path / "run")
+    camera.release.set()
+    assert run.outcome.status == "completed" and run.outcome.ticks == 2 * 160
+    assert run.outcome.frames == 0 and not camera.closed  # not closed under a pending read
+    assert "camera read did not return" in caplog.text
+    events = [json.loads(x) for x in (run.run_dir / "events.jsonl").read_text().splitlines()]
+    assert events[-1]["kind"] == "safe_state"
+
+
+def test_sim_camera_on_hardware_means_no_video_and_says_so(write_protocol, tmp_path, caplog):
+    protocol = _protocol(write_protocol, {"source": "sim"})
+    with caplog.at_level(logging.WARNING):
+        run = _serial_run("link", protocol, tmp_path / "run")
+    assert run.outcome.status == "completed" and not (run.run_dir / "camera").exists()
+    assert "simulated camera exists only on the sim backend" in caplog.text
+
+
+def test_live_camera_on_the_sim_backend_is_refused(write_protocol, tmp_path, clip):
+    protocol = _protocol(write_protocol, {"source": "clip/video_0000.avi"})
+    with pytest.raises(InputError, match="the sim backend films with its simulated camera"):
+        acquire(protocol, tmp_path / "run", progress=False)
