@@ -42,6 +42,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
+import scenes  # benchmarks/scenes.py: the distractor family
 from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 
 from elps.acquisition.config import CameraConfig
@@ -703,14 +704,44 @@ def bench_vasotracker_simulated(n_frames: int) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def bench_distractors(n_seeds: int, n_frames: int = 16) -> pd.DataFrame:
+    """Table 6: the distractor family (scenes.py, independent of the simulated camera), fresh
+    seeds each run: per kind, outer RMS and the worst frame over all its frames, the fraction
+    of frames with an inner diameter (every scene's lumen is open) and the inner RMS."""
+    seeds = np.random.default_rng().integers(0, 2**31, n_seeds)
+    rows = {}
+    for kind in scenes.KINDS:
+        outer, inner = [], []
+        for seed in seeds:
+            scene = scenes.render(kind, int(seed), n_frames)
+            table = track_frames(scene.frames, axis=scene.axis)
+            outer.append(table["outer_diameter"].to_numpy() - scene.outer_px)
+            inner.append(table["inner_diameter"].to_numpy() - scene.inner_px)
+        eo, ei = np.concatenate(outer), np.concatenate(inner)
+        rows[kind] = {
+            "outer_rms_px": float(np.sqrt(np.mean(eo**2))),
+            "outer_worst_px": float(np.max(np.abs(eo))),
+            "inner_coverage_%": 100 * float(np.isfinite(ei).mean()),
+            "inner_rms_px": float(np.sqrt(np.nanmean(ei**2))),
+        }
+    return pd.DataFrame(rows).T
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="frames per speed test")
+    parser.add_argument("--seeds", type=int, default=5, help="fresh scenes per distractor kind")
+    parser.add_argument(
+        "--only-distractors", action="store_true", help="print table 6 (and 1) only"
+    )
     args = parser.parse_args()
     pd.set_option("display.width", 200)
     pd.set_option("display.max_columns", None)
     pd.set_option("display.float_format", lambda v: f"{v:.3f}")
     print("1. Speed (2-core machine)\n", bench_speed(args.frames), "\n", sep="")
+    if args.only_distractors:
+        print("6. Distractor family, fresh seeds\n", bench_distractors(args.seeds), sep="")
+        return
     print("2. Accuracy on simulated frames, pixels\n", bench_accuracy(60), "\n", sep="")
     print("3. Hard synthetic frames, pixels\n", bench_hard(60), "\n", sep="")
     real = bench_real()
@@ -724,6 +755,7 @@ def main() -> None:
         print("4d. Real outer diameter with the layer counted in\n", tissue, "\n", sep="")
         print("4e. The same under extra defocus, pixels\n", focus, "\n", sep="")
     print("5. VasoTracker's rule on simulated frames, pixels\n", bench_vasotracker_simulated(30))
+    print("\n6. Distractor family, fresh seeds\n", bench_distractors(args.seeds), sep="")
 
 
 if __name__ == "__main__":

@@ -124,6 +124,8 @@ class TrackerSettings:
         of the line's wall (outer edge to the level crossing) ...
     min_inner_sigma_px: ... and not below this scale, pixels.
     min_wall_px: thinnest wall looked for (inner edges lie at least this far inside).
+    thin_wall_px: walls thinner than this (outer edge to the inner level crossing) have their
+        outer edge taken at ``min_inner_sigma_px`` (the inner edge's lobe is within reach).
     outlier_mad: lines further than this many robust sigmas from the frame's trend are
         rejected.
     min_spread_px: floor of that robust sigma, pixels (noise-free frames have a sigma of 0).
@@ -150,6 +152,7 @@ class TrackerSettings:
     inner_sigma_wall_fraction: float = 0.1
     min_inner_sigma_px: float = 0.75
     min_wall_px: float = 3.0
+    thin_wall_px: float = 6.0
     outlier_mad: float = 3.5
     min_spread_px: float = 0.5
     min_line_fraction: float = 0.25
@@ -171,6 +174,7 @@ class TrackerSettings:
             "inner_refine_px",
             "inner_sigma_wall_fraction",
             "min_inner_sigma_px",
+            "thin_wall_px",
             "outlier_mad",
             "min_spread_px",
             "min_edge_snr",
@@ -248,9 +252,14 @@ class LineEdges:
 
 def _check_frames(frames: np.ndarray) -> np.ndarray:
     if not isinstance(frames, np.ndarray):
-        raise InputError(f"frames: expected a numpy array (n, h, w) of uint8, got {type(frames)}")
-    if frames.dtype != np.uint8:
-        raise InputError(f"frames: expected dtype uint8 (8-bit grey), got {frames.dtype}")
+        raise InputError(
+            f"frames: expected a numpy array (n, h, w) of uint8 or uint16, got {type(frames)}"
+        )
+    if frames.dtype not in (np.uint8, np.uint16):
+        raise InputError(
+            f"frames: expected dtype uint8 (8-bit grey) or uint16 (12- or 16-bit grey), "
+            f"got {frames.dtype}"
+        )
     if frames.ndim == 2:
         frames = frames[None]
     if frames.ndim != 3 or min(frames.shape) == 0:
@@ -290,7 +299,7 @@ def _derivative_noise_gain(sigma_px: float) -> float:
 
 
 def detect_axis(frame: np.ndarray, sigma_px: float = 2.0) -> Axis:
-    """The vessel's direction in a (h, w) uint8 frame: "vertical" or "horizontal".
+    """The vessel's direction in a (h, w) uint8 or uint16 frame: "vertical" or "horizontal".
 
     Compares the gradient energy of the frame's two projections: a vertical vessel makes the
     column means vary strongly across x while the row means hardly vary. The projections'
@@ -358,12 +367,13 @@ def _band_profiles(frames: np.ndarray, geometry: ScanGeometry) -> np.ndarray:
             [frames[:, start : start + b, c0:c1] for start in geometry.line_start_px], axis=1
         )
     else:
-        bands = np.empty((n, n_lines, b, c1 - c0), np.uint8)
+        bands = np.empty((n, n_lines, b, c1 - c0), frames.dtype)
         for k, frame in enumerate(frames):
             for i, start in enumerate(geometry.line_start_px):
                 cv2.transpose(frame[c0:c1, start : start + b], dst=bands[k, i])
     out = np.empty((n, n_lines, c1 - c0), np.float32)
-    total = bands.sum(axis=2, dtype=np.uint16 if b <= 257 else np.uint32)
+    wide = frames.dtype == np.uint16 or b > 257  # a uint16 sum would overflow
+    total = bands.sum(axis=2, dtype=np.uint32 if wide else np.uint16)
     np.multiply(total, np.float32(1.0 / b), out=out, casting="unsafe")
     return out
 
@@ -411,6 +421,32 @@ def _first_below(
     below = (u <= start[..., None]) & (u > stop[..., None]) & (profile < level[..., None])
     idx = profile.shape[-1] - 1 - np.argmax(below[..., ::-1], axis=-1)
     return np.where(below.any(axis=-1) & (idx < start), idx, -1)
+
+
+def _wall_band(side: np.ndarray, lo: np.ndarray, hi: np.ndarray, sigma_px: float) -> np.ndarray:
+    """The dark band of one wall in ``side`` (n, L, U), the smoothed profile in the wall's
+    inward coordinate u, whose outer edge the window [lo, hi) (n, L) is searched for.
+
+    The band's darkest sample lies in the window's inner half (past its middle, the coarse
+    edge: no further, so that a textured lumen darker than a faint wall is not taken); the
+    background level is the brightest sample of the window's outer half. Walking
+    out from the darkest sample, the band ends where the profile is back above half-way
+    between the two: a dark object beyond that (a suture, a pin, a bubble, a cannula) has
+    background between it and the wall and is not the wall. Returns the first u the outer
+    edge may lie at: the band's end less the derivative's reach.
+    """
+    u = np.arange(side.shape[-1])
+    middle = 0.5 * (lo + hi)
+    inner_half = (u >= middle[..., None]) & (u < hi[..., None])
+    dark = np.argmin(np.where(inner_half, side, np.inf), axis=-1)
+    wall = np.take_along_axis(side, dark[..., None], axis=-1)[..., 0]
+    outer_half = (u >= lo[..., None]) & (u < middle[..., None])
+    background = np.where(outer_half, side, -np.inf).max(axis=-1)
+    level = 0.5 * (wall + background)
+    bright = (u < dark[..., None]) & (side > level[..., None])
+    end = side.shape[-1] - 1 - np.argmax(bright[..., ::-1], axis=-1)
+    end = np.where(bright.any(axis=-1), end, 0)
+    return np.maximum(end - int(np.ceil(2 * sigma_px)), 0)
 
 
 def _peak_near(strength: np.ndarray, centre: np.ndarray, radius: int) -> np.ndarray:
@@ -543,11 +579,15 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     a0, a1 = int(low_window[0].min()), int(centre.max()) + 1
     b0, b1 = int(centre.min()), int(high_window[1].max()) + 1
     falling = (-grad[..., a0:a1], np.flip(grad[..., b0:b1], -1))
+    smooth = _gaussian(profiles[..., a0:b1], s.edge_sigma_px, order=0)
+    sides = (smooth[..., : a1 - a0], np.flip(smooth[..., b0 - a0 :], -1))
     outer_u, outer_edge = [], []
-    for strength, lo, hi in (
-        (falling[0], low_window[0] - a0, low_window[1] - a0 + 1),
-        (falling[1], b1 - 1 - high_window[1], b1 - 1 - high_window[0] + 1),
+    for strength, side, lo, hi in (
+        (falling[0], sides[0], low_window[0] - a0, low_window[1] - a0 + 1),
+        (falling[1], sides[1], b1 - 1 - high_window[1], b1 - 1 - high_window[0] + 1),
     ):
+        band_lo = _wall_band(side, lo, hi, s.edge_sigma_px)
+        lo = np.maximum(lo, band_lo)
         u, edge = _outermost_peak(strength[..., : int(hi.max()) + 1], lo, hi, s.edge_fraction)
         outer_u.append(u)
         outer_edge.append(edge)
@@ -561,20 +601,16 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     u_low, u_high = (np.where(balanced, u, np.nan) for u in outer_u)
     outer_low = a0 + u_low
     outer_high = b1 - 1 - u_high
-    outer_in, outer_w, outer_spread, n_outer = _robust_trend(
-        outer_high - outer_low, line_pos, s.outlier_mad, s.min_spread_px
-    )
 
     # Step 4, inner edges, on the crop [a0, b1) smoothed like the derivative.
     found = np.isfinite(outer_low) & np.isfinite(outer_high)
-    smooth = _gaussian(profiles[..., a0:b1], s.edge_sigma_px, order=0)
     lo_x = np.where(found, outer_low - a0, 0.0)
     hi_x = np.where(found, outer_high - a0, 0.0)
     mid_x = np.round(0.5 * (lo_x + hi_x)).astype(np.intp)
     crosses = []
     for side, outer_u, mid_u, quarter in (
-        (smooth[..., : a1 - a0], u_low, mid_x, (0.25, 0.5)),
-        (np.flip(smooth[..., b0 - a0 :], -1), u_high, b1 - 1 - a0 - mid_x, (0.5, 0.75)),
+        (sides[0], u_low, mid_x, (0.25, 0.5)),
+        (sides[1], u_high, b1 - 1 - a0 - mid_x, (0.5, 0.75)),
     ):
         samples = np.round(lo_x[..., None] + (hi_x - lo_x)[..., None] * np.linspace(*quarter, 9))
         lumen = np.median(np.take_along_axis(smooth, samples.astype(np.intp), axis=-1), axis=-1)
@@ -613,6 +649,28 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
             inner_u[k] = np.where(finer, fine_u, inner_u[k])
     inner_low = a0 + inner_u[0]
     inner_high = b1 - 1 - inner_u[1]
+    # A thin wall's two edges lie within the derivative's reach of each other: at
+    # edge_sigma_px the inner edge's lobe pulls the outer peak outwards. Such walls (outer
+    # edge to the crossing under thin_wall_px) have their outer edge at min_inner_sigma_px.
+    for k, (cross, outer_u) in enumerate(((crosses[0], u_low), (crosses[1], u_high))):
+        with np.errstate(invalid="ignore"):
+            thin = (cross >= 0) & np.isfinite(outer_u) & (cross - outer_u < s.thin_wall_px)
+        if not thin.any():
+            continue
+        near = np.where(thin, np.round(np.nan_to_num(outer_u)), -1).astype(np.intp)
+        u0 = max(0, int(near[thin].min()) - s.inner_refine_px - 1)
+        u1 = int(near[thin].max()) + s.inner_refine_px + 2
+        if k == 0:
+            fall = -_gaussian_span(profiles, s.min_inner_sigma_px, a0 + u0, a0 + u1)
+            u_low = np.where(thin, u0 + _peak_near(fall, near - u0, 1), u_low)
+        else:
+            fall = np.flip(_gaussian_span(profiles, s.min_inner_sigma_px, b1 - u1, b1 - u0), -1)
+            u_high = np.where(thin, u0 + _peak_near(fall, near - u0, 1), u_high)
+    outer_low = a0 + u_low
+    outer_high = b1 - 1 - u_high
+    outer_in, outer_w, outer_spread, n_outer = _robust_trend(
+        outer_high - outer_low, line_pos, s.outlier_mad, s.min_spread_px
+    )
     inner_in, inner_w, inner_spread, n_inner = _robust_trend(
         inner_high - inner_low, line_pos, s.outlier_mad, s.min_spread_px
     )
@@ -769,7 +827,7 @@ def detect_edges(
     n_lines: int = 24,
     settings: TrackerSettings = _DEFAULT,
 ) -> LineEdges:
-    """Per-line outer and inner edges of (n, h, w) uint8 ``frames``, pixels (see
+    """Per-line outer and inner edges of (n, h, w) uint8 or uint16 ``frames``, pixels (see
     :class:`LineEdges`); the arguments are those of :func:`track_frames`."""
     frames = _check_frames(frames)
     return _measure(frames, _geometry(frames[0], axis, roi, n_lines, settings), settings)
@@ -783,7 +841,7 @@ def track_frames(
     n_lines: int = 24,
     settings: TrackerSettings = _DEFAULT,
 ) -> pd.DataFrame:
-    """Outer and inner diameter of the vessel in each of (n, h, w) uint8 ``frames``.
+    """Outer and inner diameter of the vessel in each of (n, h, w) uint8 or uint16 ``frames``.
 
     ``um_per_px``: calibration, µm per pixel (diameters come out in pixels when it is 1).
     ``axis``: the vessel's direction, "horizontal", "vertical" or "auto" (:func:`detect_axis`
@@ -807,9 +865,9 @@ def track_chunks(
     n_lines: int = 24,
     settings: TrackerSettings = _DEFAULT,
 ) -> pd.DataFrame:
-    """:func:`track_frames` over a stream of (k, h, w) uint8 frame stacks, holding one stack
-    at a time; the axis and scan lines are set on the first frame. Same table, frames
-    numbered from 0 across the stacks."""
+    """:func:`track_frames` over a stream of (k, h, w) uint8 or uint16 frame stacks, holding
+    one stack at a time; the axis and scan lines are set on the first frame. Same table,
+    frames numbered from 0 across the stacks."""
     um_per_px = _check_scale(um_per_px)
     geometry = None
     tables = []
@@ -914,14 +972,15 @@ def track_video(
     chunk_frames: int = 256,
     workers: int | None = None,
     progress: bool | None = None,
+    desc: str = "tracking diameter",
 ) -> pd.DataFrame:
     """:func:`track_frames` on a video file, a multi-page TIFF or a run's camera/ folder of
     segments, decoded and tracked ``chunk_frames`` frames at a time so that memory stays
     bounded. ``workers``: processes that decode and track a camera folder's segments side by
     side (None: one per CPU; always 1 where processes cannot be forked or inside a daemonic
     process such as a Dask worker; the result is the same table as with 1). ``progress``:
-    show a tqdm bar (None: only when there is more than one chunk). Returns the table of
-    :func:`track_frames`, frames numbered from 0 in video order."""
+    show a tqdm bar (None: only when there is more than one chunk), labelled ``desc``.
+    Returns the table of :func:`track_frames`, frames numbered from 0 in video order."""
     folder = Path(source).is_dir()
     segments = video.segments(source) if folder else []
     total = sum(s.n_frames for s in segments) if folder else frame_count(source)
@@ -929,7 +988,7 @@ def track_video(
         raise InputError(f"{source}: holds no readable frame (expected video_0000.avi, ...)")
     n_workers = _worker_count(workers, max(len(segments), 1))
     show = total > chunk_frames if progress is None else progress
-    with tqdm(total=total or None, unit="frame", disable=not show, desc=Path(source).name) as bar:
+    with tqdm(total=total or None, unit="frame", disable=not show, desc=desc) as bar:
         if n_workers > 1:
             tracked = _track_folder(
                 segments, um_per_px, axis, roi, n_lines, settings, n_workers, bar
