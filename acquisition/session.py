@@ -5,24 +5,27 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import shutil
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+import serial
 
 import elps
 from elps.acquisition.backend import Backend
-from elps.acquisition.control.delay import CommandDelay, DelayCompensatedMPC
+from elps.acquisition.control.delay import CommandDelay
 from elps.acquisition.control.design import Design, design, load_gains
+from elps.acquisition.control.kinds import build_controller, controller_metadata, resolve_kind
 from elps.acquisition.control.model import (
     StateSpaceModel,
     load_model,
     model_to_dict,
     reference_model_path,
 )
-from elps.acquisition.control.mpc import MPCController, MPCGains
+from elps.acquisition.control.mpc import MPCGains
 from elps.acquisition.hardware.capture import (
     FRAME_COLUMNS,
     CaptureThread,
@@ -64,14 +67,15 @@ def resolve_model(protocol: Protocol, backend: str) -> StateSpaceModel:
     """The controller's plant model, resampled (exact ZOH) to the protocol's loop rate.
 
     ``controller.model`` is 'reference', 'rig', a JSON path (relative to the protocol file)
-    or 'auto' ('rig' on the simulated backend, 'reference' on hardware). The authors'
-    identified model carries a slow leak mode that the simulated rig does not have (DESIGN.md
-    treats it as an identification artefact); a controller built on it holds dP about
-    0.2 cmH2O low on the simulator, since this MPC has no integral action.
+    or 'auto': 'reference' on every backend (``backend`` no longer changes it), so that a
+    simulated run meets the same model error as a rig does. The authors' identified model
+    carries a slow leak mode that the simulated rig does not have (DESIGN.md treats it as an
+    identification artefact): the offset-free law (``controller.kind``) removes the constant
+    error it causes; the paper's law, without integral action, holds dP about 0.23 cmH2O low.
     """
     spec = protocol.controller.model
     if spec == "auto":
-        spec = "rig" if backend == "sim" else "reference"
+        spec = "reference"
     Ts = 1.0 / protocol.loop_rate_hz
     if spec == "rig":
         props = draw_vessel(protocol.vessel, np.random.default_rng(0))
@@ -221,6 +225,22 @@ class SerialOptions:
 BACKENDS = ("sim", "uno32", "link")
 
 
+def _check_port_opens(port: str, given: str) -> None:
+    """Open and close the serial device ``port``, so that one that cannot be opened (a typo,
+    an emulator no longer running, no permission) is refused before the run directory exists.
+    The backend opens it again when the run starts; a uno32 board resets on each open, and
+    its reset wait follows the second. ``given``: where the port came from, for the message."""
+    try:
+        serial.Serial(port).close()
+    except (serial.SerialException, OSError) as exc:
+        # pyserial repeats the OS error inside its own message; say it once
+        reason = f"[Errno {exc.errno}] {os.strerror(exc.errno)}" if exc.errno else str(exc)
+        raise InputError(
+            f"{given} {port}: cannot open the serial device: {reason} (is the rig connected, "
+            "or elps-emulate running? it prints its port)"
+        ) from None
+
+
 def _warn_leak_travel(protocol: Protocol, refs: References) -> None:
     travel_mm = leak_travel_mm(protocol.rig, refs.Pavg, refs.rate_hz)
     if travel_mm > protocol.rig.valve_toggle_mm:
@@ -250,7 +270,8 @@ def acquire(
     """Run a protocol and write its run directory.
 
     Everything that can be checked is checked before anything moves: the protocol, the
-    model, the gains and the output directory.
+    seed, the serial port (opened and closed again), the model, the gains and the output
+    directory; a refusal is an ``InputError`` and leaves no run directory.
 
     ``backend`` is 'sim' (default), 'uno32' (the original firmware) or 'link' (host control
     over the framed link protocol); the last two need ``serial_options.port``.
@@ -260,7 +281,9 @@ def acquire(
     protocol_path = resolve_protocol_path(protocol_path)
     protocol = load_protocol(protocol_path)
     if seed is not None:
-        protocol = protocol.model_copy(update={"seed": seed})
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
+        protocol = protocol.model_copy(update={"seed": int(seed)})
     backend_name = backend or protocol.backend
     if backend_name not in BACKENDS:
         raise InputError(f"--backend {backend_name}: expected one of {', '.join(BACKENDS)}")
@@ -277,14 +300,16 @@ def acquire(
         )
     if backend_name == "uno32" and opts.uno32_mode not in ("c", "i", "d"):
         raise InputError(f"--uno32-mode {opts.uno32_mode}: expected c, i or d")
+    kind = resolve_kind(protocol.controller, backend_name == "uno32" and opts.uno32_mode == "c")
     if command_delay_ticks not in (None, 0, 1) or (command_delay_ticks and backend_name != "sim"):
         raise InputError(
             f"command_delay_ticks = {command_delay_ticks}: expected 0 or 1, on the sim backend"
         )
+    if backend_name != "sim":
+        _check_port_opens(port, "--port" if opts.port else f"{protocol.source}: port")
     controller_design = resolve_design(protocol, backend_name)
     gains_file = gains_path(protocol)
     model, gains, L = controller_design.model, controller_design.gains, controller_design.L
-    controller = MPCController(gains, L, protocol.controller.u_limit_V)
     refs = reference_arrays(protocol)
     run_dir = Path(out) if out is not None else default_run_dir(protocol)
     board: Uno32Port | None = None
@@ -320,8 +345,9 @@ def acquire(
     delay = rig.command_delay_ticks if rig is not None else 0
     if backend_name == "sim" and command_delay_ticks:
         delay = 1
-    if delay:
-        controller = DelayCompensatedMPC(controller)
+    controller = build_controller(
+        kind, controller_design, protocol.controller, delay, protocol.rig, backend_name != "sim"
+    )
     cam = protocol.camera
     source = _live_camera(protocol, backend_name)
     record_video = cam.enabled and (backend_name == "sim" or source is not None)
@@ -342,6 +368,7 @@ def acquire(
             for i, (s, t0) in enumerate(zip(protocol.stages, protocol.stage_starts_s, strict=True))
         ],
         "model": model_to_dict(model),
+        "controller": controller_metadata(kind, controller),
         "gains": {
             "Hp": gains.Hp,
             "Kca": gains.Kca,

@@ -2,24 +2,42 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
 import signal
 import sys
 from collections.abc import Sequence
 
-from elps.cli.arguments import RT_PRIORITY_RANGE, int_in, sigterm_as_interrupt
-from elps.errors import InputError
+from elps.cli.arguments import (
+    EXIT_INCOMPLETE,
+    EXIT_OK,
+    RT_PRIORITY_RANGE,
+    CommandParser,
+    command,
+    configure_logging,
+    directory_to_write,
+    int_in,
+    non_empty,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    sigterm_as_interrupt,
+)
 
 
+@command("elps-acquire")
 def acquire_main(argv: Sequence[str] | None = None) -> int:
     """``elps-acquire PROTOCOL.yaml [--backend sim] [--out DIR] [--seed N] [--realtime]
     [--rt-priority N]``."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="elps-acquire",
         description="Run a protocol on the rig (or the simulated rig) and write a run directory.",
     )
-    parser.add_argument("protocol", help="protocol YAML file (see docs/protocols.md)")
+    parser.add_argument(
+        "protocol",
+        type=non_empty("a protocol YAML file or a shipped protocol's name"),
+        metavar="PROTOCOL",
+        help="protocol YAML file, or the name of a shipped one (see docs/protocols.md)",
+    )
     parser.add_argument(
         "--backend",
         choices=["sim", "uno32", "link"],
@@ -27,7 +45,10 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
         help="rig backend (default: the protocol's, normally sim)",
     )
     parser.add_argument(
-        "--port", default=None, help="serial device of the uno32/link rig, e.g. /dev/ttyUSB0"
+        "--port",
+        type=non_empty("a serial device"),
+        default=None,
+        help="serial device of the uno32/link rig, e.g. /dev/ttyUSB0",
     )
     parser.add_argument(
         "--uno32-mode",
@@ -37,21 +58,27 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--reset-wait-s",
-        type=float,
+        type=non_negative_float("a time in s"),
         default=7.0,
         help="uno32: wait after opening the port while the board resets (default 7)",
     )
     parser.add_argument(
         "--timeout-s",
-        type=float,
+        type=positive_float("a time in s"),
         default=0.2,
         help="uno32/link: longest wait for the next line/sample before it is a fault",
     )
     parser.add_argument(
-        "--out", default=None, help="run directory to create (default: runs/<timestamp>_<name>)"
+        "--out",
+        type=directory_to_write("a run directory to create"),
+        default=None,
+        help="run directory to create (default: runs/<timestamp>_<name>)",
     )
     parser.add_argument(
-        "--seed", type=int, default=None, help="vessel and noise seed (default: the protocol's)"
+        "--seed",
+        type=non_negative_int,
+        default=None,
+        help="vessel and noise seed, an integer >= 0 (default: the protocol's)",
     )
     parser.add_argument(
         "--realtime", action="store_true", help="pace the simulation to the wall clock"
@@ -67,43 +94,39 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging(args.debug)
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
-    logging.getLogger("elps.acquisition.hardware.uno32").setLevel(
-        logging.INFO
-    )  # board status lines
+    board_log = logging.getLogger("elps.acquisition.hardware.uno32")
+    if board_log.getEffectiveLevel() > logging.INFO:  # the board's status lines are shown
+        board_log.setLevel(logging.INFO)
     from elps.acquisition.protocol import load_protocol, protocol_path
     from elps.acquisition.session import SerialOptions, acquire
 
-    try:
-        if args.rt_priority is not None:
-            backend = args.backend or load_protocol(protocol_path(args.protocol)).backend
-            if backend != "link":
-                given = "--backend" if args.backend else "the protocol's backend"
-                parser.error(
-                    "argument --rt-priority: expected the link backend (only it runs its "
-                    f"control loop under SCHED_FIFO), but {given} is {backend}"
-                )
-        result = acquire(
-            args.protocol,
-            args.out,
-            seed=args.seed,
-            backend=args.backend,
-            realtime=args.realtime,
-            progress=not args.quiet,
-            serial_options=SerialOptions(
-                port=args.port,
-                uno32_mode=args.uno32_mode,
-                reset_wait_s=args.reset_wait_s,
-                timeout_s=args.timeout_s,
-                realtime_priority=args.rt_priority,
-            ),
-        )
-    except InputError as exc:
-        print(f"elps-acquire: {exc}", file=sys.stderr)
-        return 2
+    if args.rt_priority is not None:
+        backend = args.backend or load_protocol(protocol_path(args.protocol)).backend
+        if backend != "link":
+            given = "--backend" if args.backend else "the protocol's backend"
+            parser.error(
+                "argument --rt-priority: expected the link backend (only it runs its "
+                f"control loop under SCHED_FIFO), but {given} is {backend}"
+            )
+    result = acquire(
+        args.protocol,
+        args.out,
+        seed=args.seed,
+        backend=args.backend,
+        realtime=args.realtime,
+        progress=not args.quiet,
+        serial_options=SerialOptions(
+            port=args.port,
+            uno32_mode=args.uno32_mode,
+            reset_wait_s=args.reset_wait_s,
+            timeout_s=args.timeout_s,
+            realtime_priority=args.rt_priority,
+        ),
+    )
     outcome = result.outcome
     if outcome.status != "completed":
         print(f"elps-acquire: run {outcome.status}: {outcome.reason}", file=sys.stderr)
     print(result.run_dir)
-    return 0 if outcome.status == "completed" else 1
+    return EXIT_OK if outcome.status == "completed" else EXIT_INCOMPLETE

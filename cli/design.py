@@ -2,83 +2,144 @@
 
 from __future__ import annotations
 
-import argparse
-import logging
-import sys
+import signal
 from collections.abc import Sequence
 from pathlib import Path
 
-from elps.errors import InputError
+from elps.cli.arguments import (
+    EXIT_OK,
+    CommandParser,
+    command,
+    configure_logging,
+    directory_to_write,
+    existing_file,
+    non_empty,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    sigterm_as_interrupt,
+)
+from elps.cli.outputs import check_output_folder, one_line_warnings, staged, status_lines
+
+DESIGN_FILES = ("gains.json", "elps_gains.h")
+PREVIEW_FILES = ("preview.png",)
 
 
+@command("elps-design")
 def design_main(argv: Sequence[str] | None = None) -> int:
-    """``elps-design MODEL.json [--rate HZ] [--Hp N] [--weights FILE] [--out DIR]
-    [--protocol P]``: gains.json, elps_gains.h and a closed-loop preview (preview.png)."""
-    parser = argparse.ArgumentParser(
+    """``elps-design MODEL.json [--rate HZ] [--Hp N] [--weights FILE] [--out DIR] [--force]
+    [--protocol P]``: gains.json, elps_gains.h and a closed-loop preview (preview.png).
+
+    Everything is checked before anything is written, and the output folder is written all or
+    nothing (``elps.cli.outputs``): an existing design there is replaced only with ``--force``.
+    """
+    parser = CommandParser(
         prog="elps-design",
         description="Design the MPC and observer (Eqs. 2-8) for a plant model; write gains.json, "
-        "the firmware's C header and a closed-loop preview on the simulated rig.",
+        "the firmware's C header and a closed-loop preview on the simulated rig. The output "
+        "folder is written all or nothing; an earlier design there is replaced only with "
+        "--force.",
     )
-    parser.add_argument("model", help="model JSON (reference layout), or 'reference'")
     parser.add_argument(
-        "--rate", type=float, default=None, help="loop rate in Hz (default: the model's own)"
+        "model",
+        type=non_empty("a model JSON file or 'reference'"),
+        metavar="MODEL",
+        help="model JSON (reference layout), or 'reference'",
     )
-    parser.add_argument("--Hp", type=int, default=5, help="prediction horizon (default 5)")
+    parser.add_argument(
+        "--rate",
+        type=positive_float("a loop rate in Hz"),
+        default=None,
+        help="loop rate in Hz (default: the model's own)",
+    )
+    parser.add_argument(
+        "--Hp", type=positive_int, default=5, help="prediction horizon in samples (default 5)"
+    )
     parser.add_argument(
         "--weights",
+        type=existing_file("a weights YAML/JSON file"),
         default=None,
         help="YAML/JSON with Q_diagonal, R_diagonal (or Q_diagonal_ramps), kalman_Qn, kalman_Rn "
         "(default: the authors')",
     )
     parser.add_argument(
-        "--out", default=None, help="output directory (default: designs/<model>_<rate>Hz)"
+        "--out",
+        type=directory_to_write("a folder for the design"),
+        default=None,
+        help="output folder (default: designs/<model>_<rate>Hz); it must not hold files "
+        "unless they are an earlier design and --force is given",
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an earlier design in the output folder (once the new one is complete)",
     )
     parser.add_argument(
         "--protocol",
+        type=non_empty("a protocol YAML file or a shipped protocol's name"),
         default="fig4_triad",
         help="protocol for the preview, a YAML file or a shipped name (default fig4_triad)",
     )
-    parser.add_argument("--seed", type=int, default=None, help="preview seed")
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=None, help="preview seed, an integer >= 0"
+    )
     parser.add_argument("--no-preview", action="store_true", help="skip the simulated preview")
+    parser.add_argument("--quiet", action="store_true", help="no status lines or progress bar")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging(args.debug)
+    signal.signal(signal.SIGTERM, sigterm_as_interrupt)  # so that it, too, cleans up
+    say = status_lines("elps-design", args.quiet)
 
     from elps.acquisition.control.design import (
         design,
         preview,
         preview_figure,
+        preview_protocol,
         read_weights,
+        relocate_preview,
         save_gains,
         write_gains_header,
     )
     from elps.acquisition.control.model import load_model, reference_model_path
 
-    try:
-        model_path = reference_model_path() if args.model == "reference" else Path(args.model)
-        weights, kalman = read_weights(args.weights) if args.weights else (None, None)
-        result = design(
-            load_model(model_path), rate_hz=args.rate, Hp=args.Hp, weights=weights, kalman=kalman
-        )
-        out = (
-            Path(args.out)
-            if args.out
-            else Path("designs") / f"{model_path.stem}_{result.rate_hz:g}Hz"
-        )
-        gains_file = save_gains(result, out / "gains.json")
-        print(gains_file)
-        print(write_gains_header(result, out / "elps_gains.h", str(model_path)))
+    model_path = reference_model_path() if args.model == "reference" else Path(args.model)
+    weights, kalman = read_weights(args.weights) if args.weights else (None, None)
+    result = design(
+        load_model(model_path), rate_hz=args.rate, Hp=args.Hp, weights=weights, kalman=kalman
+    )  # milliseconds: the checks of the model and the weights, not a step to report
+    out = (
+        Path(args.out) if args.out else Path("designs") / f"{model_path.stem}_{result.rate_hz:g}Hz"
+    )
+    check_output_folder(out, force=args.force, marker="gains.json", what="a design")
+    if not args.no_preview:
+        previewed = preview_protocol(args.protocol, result)
+    with one_line_warnings("elps-design"), staged(out) as stage:
+        gains_file = save_gains(result, stage / "gains.json")
+        write_gains_header(result, stage / "elps_gains.h", str(model_path))
         if not args.no_preview:
-            run = preview(gains_file, args.protocol, out / "preview_run", seed=args.seed)
+            say(
+                f"preview of the design (Hp = {result.Hp}, {result.rate_hz:g} Hz): "
+                f"{previewed.name}, {previewed.duration_s:g} s in the simulator"
+            )
+            run = preview(
+                gains_file,
+                args.protocol,
+                stage / "preview_run",
+                seed=args.seed,
+                progress=not args.quiet,
+            )
+            say("writing preview.png")
             title = (
                 f"{model_path.name} at {result.rate_hz:g} Hz, Hp = {result.Hp}: "
                 f"{Path(args.protocol).stem} in the simulator"
             )
-            print(preview_figure(run, out / "preview.png", title))
-            print(
-                f"preview {args.protocol}: RMS error dP {run.rms_dP_cmH2O:.4f} cmH2O, "
-                f"Pavg {run.rms_Pavg_cmH2O:.4f} cmH2O (run {run.run_dir})"
-            )
-    except InputError as exc:
-        print(f"elps-design: {exc}", file=sys.stderr)
-        return 2
-    return 0
+            preview_figure(run, stage / "preview.png", title)
+            relocate_preview(run.run_dir, stage, out)
+    for name in DESIGN_FILES + (() if args.no_preview else PREVIEW_FILES):
+        print(out / name)
+    if not args.no_preview:
+        print(
+            f"preview {args.protocol}: RMS error dP {run.rms_dP_cmH2O:.4f} cmH2O, "
+            f"Pavg {run.rms_Pavg_cmH2O:.4f} cmH2O (run {out / 'preview_run'})"
+        )
+    return EXIT_OK

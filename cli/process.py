@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
 from collections.abc import Sequence
 
+from elps.cli.arguments import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    CommandParser,
+    command,
+    configure_logging,
+    directory_to_write,
+    non_empty,
+    positive_float,
+)
 from elps.errors import InputError
 
 
+@command("elps-process")
 def process_main(argv: Sequence[str] | None = None) -> int:
     """``elps-process RUN_DIR [RUN_DIR ...] [--window-s 5] [--diameter auto]
     [--scheduler ADDRESS] [--cohort-out DIR] [--quiet]``.
@@ -21,15 +30,24 @@ def process_main(argv: Sequence[str] | None = None) -> int:
     the cohort folder. Returns 0 when every run was processed, 2 when any could not be (the
     others still are).
     """
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="elps-process",
         description="Synchronise, track diameter, compute windowed flow and shear stress and "
         "trend fits; writes RUN_DIR/processed/ with report.html and report.pdf, and a cohort "
         "report for several runs.",
     )
-    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories")
     parser.add_argument(
-        "--window-s", type=float, default=5.0, help="window length for Eq. 9, s (default 5)"
+        "run_dirs",
+        nargs="+",
+        type=non_empty("a run directory"),
+        metavar="RUN_DIR",
+        help="run directories (written by elps-acquire)",
+    )
+    parser.add_argument(
+        "--window-s",
+        type=positive_float("a window length in s"),
+        default=5.0,
+        help="window length for Eq. 9, s (default 5)",
     )
     parser.add_argument(
         "--diameter",
@@ -44,7 +62,7 @@ def process_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--womersley-hz",
-        type=float,
+        type=positive_float("a frequency in Hz"),
         default=None,
         metavar="F",
         help="frequency of the Womersley number, Hz (default: the diameter's dominant "
@@ -52,6 +70,7 @@ def process_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--scheduler",
+        type=non_empty("a Dask scheduler address or 'serial'"),
         default=None,
         metavar="ADDRESS",
         help="Dask scheduler of an existing cluster, e.g. tcp://host:8786; 'serial' for no "
@@ -59,13 +78,14 @@ def process_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--cohort-out",
+        type=directory_to_write("a folder for the cohort report"),
         default=None,
         metavar="DIR",
         help="folder of the cohort report (default: cohort/ under the runs' common parent)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging(args.debug)
     from elps.reports.cohort import write_runs_cohort
     from elps.reports.parallel import process_runs
 
@@ -75,19 +95,15 @@ def process_main(argv: Sequence[str] | None = None) -> int:
         "compliance_correction": not args.no_compliance_correction,
         "womersley_frequency_hz": args.womersley_hz,
     }
-    try:
-        results = process_runs(
-            args.run_dirs, scheduler=args.scheduler, progress=not args.quiet, **options
-        )
-    except InputError as exc:
-        print(f"elps-process: {exc}", file=sys.stderr)
-        return 2
-    code = 0
+    results = process_runs(
+        args.run_dirs, scheduler=args.scheduler, progress=not args.quiet, **options
+    )
+    code = EXIT_OK
     done = []
     for run_dir, result in zip(args.run_dirs, results, strict=True):
         if isinstance(result, InputError):
             print(f"elps-process: {result}", file=sys.stderr)
-            code = 2
+            code = EXIT_BAD_INPUT
             continue
         done.append(result)
         print(f"{run_dir.rstrip('/')}/{result.processed_dir.name}/report.html")

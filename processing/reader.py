@@ -11,7 +11,11 @@ docs/run_directory.md), cut to what can be trusted:
   may be partial in some tables and not in others, is dropped from every table, with a
   warning;
 - **truncated** tables (a partial last record, tables cut at different ticks, frames whose
-  video frame is not on disk) are cut to their common part, with a warning.
+  video frame is not on disk) are cut to their common part, with a warning;
+- a **lockstep** run (``pacing: lockstep``: a rehearsal through an emulator that ticked as
+  soon as the host answered) has a device clock that the host clock did not follow, so its
+  host-stamped camera frames cannot be placed on the ticks: they are ignored, with a warning
+  (its ticks are timed by the device clock, :func:`elps.processing.sync.device_clock`).
 
 What cannot be read raises :class:`elps.errors.InputError` naming the file and what was
 expected: a path that is not a run directory, a missing or unreadable control table, a
@@ -30,7 +34,7 @@ import pandas as pd
 
 from elps import video
 from elps.errors import InputError
-from elps.rundir import FORMAT_VERSION, read_events, read_metadata, read_table
+from elps.rundir import FORMAT_VERSION, PACINGS, read_events, read_metadata, read_table
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +88,12 @@ class RunData:
     n_video_frames: int
     dropped_s: float = 0.0
     notes: tuple[str, ...] = field(default=())
+
+    @property
+    def pacing(self) -> str | None:
+        """How the device ticked (``elps.rundir.PACINGS``): ``realtime`` or ``lockstep``;
+        None for simulated runs and hardware runs recorded before the pacing was."""
+        return self.metadata.get("pacing")
 
     @property
     def is_simulated(self) -> bool:
@@ -206,6 +216,24 @@ def _read_camera(
     return frames, frame_truth, units, camera_dir, n_video
 
 
+def locate_run(path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The run directory at ``path`` and its metadata, or an :class:`InputError` that says
+    what ``path`` is instead (empty, a file, nothing, a directory without metadata.json)."""
+    if str(path) == "":  # Path("") would be the current directory
+        raise InputError(
+            "run directory: an empty path (an unset variable, or a command substitution that "
+            "failed?); expected a run directory"
+        )
+    run_dir = Path(path)
+    if run_dir.is_file():
+        protocol = run_dir.suffix in (".yaml", ".yml")
+        hint = " (to run a protocol, use elps-acquire)" if protocol else ""
+        raise InputError(f"{run_dir}: is a file, not a run directory{hint}")
+    if not run_dir.is_dir():
+        raise InputError(f"{run_dir}: not a run directory (no such directory)")
+    return run_dir, read_metadata(run_dir)
+
+
 def read_run(path: str | Path, *, drop_last_s: float = KILLED_DROP_S) -> RunData:
     """Read the run directory at ``path`` for processing (module docstring).
 
@@ -213,16 +241,18 @@ def read_run(path: str | Path, *, drop_last_s: float = KILLED_DROP_S) -> RunData
     Raises :class:`InputError` when ``path`` is not a run directory or its control stream
     cannot be read; warns (and records a note) for everything that is cut or ignored.
     """
-    run_dir = Path(path)
-    if not run_dir.is_dir():
-        raise InputError(f"{run_dir}: not a run directory (no such directory)")
-    meta = read_metadata(run_dir)
+    run_dir, meta = locate_run(path)
     version = meta.get("format_version", FORMAT_VERSION)
     if version != FORMAT_VERSION:
         raise InputError(
             f"{run_dir / 'metadata.json'}: format_version {version}; expected {FORMAT_VERSION}"
         )
     status = str(meta.get("status", "running"))
+    pacing = meta.get("pacing")
+    if pacing not in (None, *PACINGS):
+        raise InputError(
+            f"{run_dir / 'metadata.json'}: pacing {pacing!r}; expected one of {', '.join(PACINGS)}"
+        )
     notes: list[str] = []
     control, control_units = _read_control(run_dir, notes)
     units = {"control": control_units}
@@ -238,7 +268,22 @@ def read_run(path: str | Path, *, drop_last_s: float = KILLED_DROP_S) -> RunData
                 f"both cut to {n}",
             )
             control, truth = control.iloc[:n], truth.iloc[:n]
+    if pacing == "lockstep":
+        notes.append(
+            "lockstep run (a rehearsal whose device ticked as fast as the host answered): "
+            "times are the device clock's"
+        )
+        log.info("%s: %s", run_dir, notes[-1])
     frames, frame_truth, camera_units, camera_dir, n_video = _read_camera(run_dir, notes)
+    if pacing == "lockstep" and frames is not None:
+        _note(
+            notes,
+            f"{run_dir}: lockstep run (the device ticked as fast as the host answered): the "
+            "camera's host-stamped frames cannot be placed on the device clock; video ignored "
+            "(rehearse with elps-emulate --realtime to record video that lines up)",
+        )
+        frames = frame_truth = camera_dir = None
+        n_video, camera_units = 0, {}
     units.update(camera_units)
     dropped_s = 0.0
     if status == "running":

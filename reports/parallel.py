@@ -95,7 +95,13 @@ def process_runs(
         client = Client(cluster)
     else:
         cluster = None
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler)
+        except (OSError, ValueError) as exc:  # a bad address, or nothing listens (timeout)
+            raise InputError(
+                f"--scheduler {scheduler}: cannot connect ({exc}); expected the address of a "
+                "running Dask scheduler, e.g. tcp://host:8786, or 'serial'"
+            ) from None
     try:
         futures = [
             client.submit(process_and_report, str(run_dir), pure=False, **options)

@@ -34,7 +34,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -63,6 +65,16 @@ _CHUNK_SAMPLES = 8192
 
 _MIN_COLUMNS_PER_ROW = 2
 """The Hankel matrices need at least this many columns per row for a usable LQ factorisation."""
+
+STATUS_INTERVAL_S = 2.0
+"""During the PEM refinement, ``identify``'s ``status`` hears how it goes about this often (s)."""
+
+Status = Callable[[str], None]
+"""A progress hook: told in one line what a long computation is doing (the CLI prints it)."""
+
+
+def silent(text: str) -> None:
+    """The ``Status`` of a caller who does not listen."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,6 +237,7 @@ def identify(
     x0: Literal["estimate", "zero"] = "estimate",
     focus: Literal["prediction", "simulation"] = "prediction",
     max_nfev: int = 100,
+    status: Status | None = None,
 ) -> StateSpaceModel:
     """Identify a discrete-time innovation-form state-space model (Eq. 1 with noise model).
 
@@ -247,6 +260,9 @@ def identify(
         K = 0 (an output-error model, returned with K = None), which favours the free-run fit
         when the disturbance is strongly coloured.
     max_nfev : bound on residual evaluations per least-squares pass of the refinement.
+    status : told what is being done: the subspace step, the start of the refinement, then
+        every ``STATUS_INTERVAL_S`` the evaluations so far and the lowest cost, and each
+        pass's result. It only listens: the model is the same with or without it.
 
     Returns
     -------
@@ -280,7 +296,9 @@ def identify(
     for j in np.flatnonzero(np.ptp(y, axis=0) == 0):
         raise InputError(f"output y[:, {j}] is constant: there is nothing to identify")
     free = _free_blocks(estimate_D, x0 == "estimate", focus == "prediction")
+    say = status or silent
 
+    say(f"subspace step ({method.upper()}, horizon {horizon}) on {u.shape[0]} samples")
     real = _Subspace.of(u, y, horizon, method).realisation(order, u, y, free)
     weight = _whitening(real.innovation_covariance(u, y))
     cost_sub = _cost(real, weight, u, y)
@@ -293,10 +311,11 @@ def identify(
         "refinement": "not run",
     }
     if refine:
-        refined, cost_ref, status = _refine(real, u, y, weight, free, max_nfev)
+        say(f"PEM refinement of the order-{order} model from cost {cost_sub:.6g}")
+        refined, cost_ref, outcome = _refine(real, u, y, weight, free, max_nfev, status=status)
         info["refined_cost"] = cost_ref
-        info["refinement"] = status
-        if status == "accepted":
+        info["refinement"] = outcome
+        if outcome == "accepted":
             real = refined
     model = real.model(Ts, with_K="K" in free)
     fits = compare(model, u, y)
@@ -831,6 +850,29 @@ def _reflect_poles(G: np.ndarray) -> np.ndarray:
 # Prediction-error refinement
 
 
+class _Heartbeat:
+    """Passes a PEM pass's residuals through and tells ``status``, at most every
+    ``STATUS_INTERVAL_S``, the evaluations so far and the lowest cost among them (the
+    criterion of ``_cost``; a refused step to an unstable model never is the lowest)."""
+
+    def __init__(self, status: Status, pass_number: int, n_samples: int, cost: float) -> None:
+        self._status, self._pass_number, self._n_samples = status, pass_number, n_samples
+        self.evaluations, self.lowest_cost = 0, cost
+        self._said_s = time.monotonic()
+
+    def __call__(self, residuals: np.ndarray) -> np.ndarray:
+        self.evaluations += 1
+        self.lowest_cost = min(self.lowest_cost, float(residuals @ residuals) / self._n_samples)
+        now_s = time.monotonic()
+        if now_s - self._said_s >= STATUS_INTERVAL_S:
+            self._said_s = now_s
+            self._status(
+                f"PEM pass {self._pass_number}: {self.evaluations} evaluations, "
+                f"lowest cost {self.lowest_cost:.6g}"
+            )
+        return residuals
+
+
 def _refine(
     start: _Realisation,
     u: np.ndarray,
@@ -839,26 +881,30 @@ def _refine(
     free: tuple[str, ...],
     max_nfev: int,
     max_passes: int = 4,
+    status: Status | None = None,
 ) -> tuple[_Realisation, float, str]:
     """Minimise the whitened one-step prediction errors (the simulation errors when K is not
-    free); returns (realisation, cost, status).
+    free); returns (realisation, cost, outcome: "accepted" or why not).
 
     Each pass re-centres the DDLC chart at the current estimate and runs a Levenberg-Marquardt
     solve (MINPACK through ``least_squares``) with the analytic Jacobian; a step to an unstable
     G or G - K C gets huge residuals, which the solver refuses. Passes continue while one
-    ends on ``max_nfev`` and still improves.
+    ends on ``max_nfev`` and still improves. ``status`` hears how each pass goes
+    (``_Heartbeat``) and how it ended.
     """
+    say = status or silent
     cost_start = _cost(start, weight, u, y)
     best, best_cost = start, cost_start
-    for _ in range(max_passes):
+    for number in range(1, max_passes + 1):
         base = best
         dirs = base.directions(_ddlc_basis(base, free), free)
+        beat = _Heartbeat(say, number, u.shape[0], best_cost)
 
-        def residuals(beta, base=base, dirs=dirs):
+        def residuals(beta, base=base, dirs=dirs, beat=beat):
             real = base.moved(dirs, beta)
             if real.radius() >= 1.0:
-                return np.full(y.size, _BARRIER_RESIDUAL)
-            return (real.innovations(u, y)[1] @ weight).ravel()
+                return beat(np.full(y.size, _BARRIER_RESIDUAL))
+            return beat((real.innovations(u, y)[1] @ weight).ravel())
 
         def jacobian(beta, base=base, dirs=dirs):
             _, de = base.moved(dirs, beta).sensitivities(dirs, u, y)
@@ -881,6 +927,7 @@ def _refine(
             sol.message,
             sol.nfev,
         )
+        say(f"PEM pass {number}: cost {best_cost:.6g} -> {cost:.6g} in {sol.nfev} evaluations")
         if not (cost < best_cost and candidate.radius() < 1.0):
             break
         gain = (best_cost - cost) / best_cost

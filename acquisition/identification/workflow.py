@@ -25,11 +25,12 @@ import control
 import numpy as np
 import pandas as pd
 import yaml
+from pydantic import ValidationError
 
 import elps
 from elps.acquisition.backend import Backend
 from elps.acquisition.control.model import StateSpaceModel, save_model
-from elps.acquisition.identification.estimator import compare, identify
+from elps.acquisition.identification.estimator import Status, compare, identify, silent
 from elps.acquisition.identification.excitation import multisine, prbs, random_binary
 from elps.acquisition.loop import CONTROL_COLUMNS, run_protocol
 from elps.acquisition.protocol import (
@@ -88,6 +89,42 @@ def _load(protocol: str | Path | None) -> Protocol:
     return load_protocol(protocol_path(protocol))
 
 
+def excitation_protocol(
+    protocol: str | Path | None = None,
+    *,
+    duration_s: float = 60.0,
+    rate_hz: float = 300.0,
+    seed: int | None = None,
+) -> Protocol:
+    """The protocol an excitation run records: the rig, vessel and safety sections (and seed)
+    of ``protocol`` (default: the default simulated rig), one stage of ``duration_s`` s at
+    ``rate_hz``, no camera. Refused with InputError when it cannot run, so that a caller can
+    check before writing anything."""
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise InputError(f"duration_s: expected a positive record length in s, got {duration_s}")
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise InputError(f"rate_hz: expected a positive sampling rate in Hz, got {rate_hz}")
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+    ):
+        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
+    base = _load(protocol)
+    config = resolved_config(base)
+    config.update(
+        name="identification",
+        loop_rate_hz=float(rate_hz),
+        seed=base.seed if seed is None else int(seed),
+        stages=[{"name": "excitation", "duration_s": float(duration_s), "dP": 0, "Pavg": 0}],
+    )
+    config["camera"]["enabled"] = False
+    try:
+        return Protocol.model_validate(config)
+    except ValidationError as exc:
+        problem = exc.errors()[0]
+        where = ".".join(str(part) for part in problem["loc"]) or "protocol"
+        raise InputError(f"excitation run: {where}: {problem['msg']}") from None
+
+
 def excitation_run(
     out: str | Path,
     protocol: str | Path | None = None,
@@ -128,19 +165,8 @@ def excitation_run(
     """
     if signal not in SIGNALS:
         raise InputError(f"signal: expected one of {', '.join(SIGNALS)}, got {signal!r}")
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise InputError(f"duration_s: expected a positive record length in s, got {duration_s}")
-    base = _load(protocol)
-    seed = base.seed if seed is None else int(seed)
-    config = resolved_config(base)
-    config.update(
-        name="identification",
-        loop_rate_hz=float(rate_hz),
-        seed=seed,
-        stages=[{"name": "excitation", "duration_s": float(duration_s), "dP": 0, "Pavg": 0}],
-    )
-    config["camera"]["enabled"] = False
-    protocol_obj = Protocol.model_validate(config)
+    protocol_obj = excitation_protocol(protocol, duration_s=duration_s, rate_hz=rate_hz, seed=seed)
+    seed = protocol_obj.seed
     refs = reference_arrays(protocol_obj)
     n = len(refs.t_s)
     Ts = 1.0 / rate_hz
@@ -201,11 +227,7 @@ def excitation_run(
         progress=progress,
         command_delay_ticks=delay,
     )
-    if outcome.status != "completed":
-        raise InputError(
-            f"{out}: the identification run was {outcome.status} ({outcome.reason}); lower "
-            "amplitude_V or duration_s"
-        )
+    outcome.require_completed(f"{out}: the identification run", "lower amplitude_V or duration_s")
     return Path(out)
 
 
@@ -334,15 +356,21 @@ def settling_time_s(model: StateSpaceModel, duration_s: float | None = None) -> 
 
 
 def siso_velocity_model(
-    record: Record, order: int = 3, fraction: float = 0.5, duration_s: float = 5.0
+    record: Record,
+    order: int = 3,
+    fraction: float = 0.5,
+    duration_s: float = 5.0,
+    status: Status | None = None,
 ) -> SisoResult:
-    """Identify the SISO model of Appendix A from mean syringe velocity (Eq. A.1) to dP."""
+    """Identify the SISO model of Appendix A from mean syringe velocity (Eq. A.1) to dP.
+
+    ``status`` hears the estimator's progress (``estimator.identify``)."""
     if record.x is None:
         raise InputError(f"{record.source}: no stage positions x1, x2: cannot form Eq. A.1")
     v = mean_syringe_velocity(record.x, record.valve, record.Ts)[:, None]
     dP = record.y[:, :1]
     est, val = record.split(fraction)
-    model = identify(v[est], dP[est], record.Ts, order)
+    model = identify(v[est], dP[est], record.Ts, order, status=status)
     fit = float(compare(model, v[val], dP[val]).fit_simulation_percent[0])
     t_settle = settling_time_s(model)
     t, step = model.step(np.ones(1), max(duration_s, 3 * t_settle))
@@ -391,6 +419,7 @@ def identify_record(
     out: str | Path | None = None,
     fraction: float = 0.5,
     siso_order: int = 3,
+    status: Status | None = None,
     **identify_options: Any,
 ) -> IdentificationResult:
     """Identify the rig from a record and (with ``out``) write the model and its figures.
@@ -398,12 +427,24 @@ def identify_record(
     The first ``fraction`` of the record estimates, the rest validates. Written into ``out``:
     ``model.json`` (reference layout, loadable by ``load_model``), ``validation.png``
     (Fig. 2a), ``singular_values.png`` (Fig. 2b), ``siso.png`` (Fig. 9: Bode plot and step
-    response with the 2 % settling time).
+    response with the 2 % settling time). ``status`` is told each step as it starts, and the
+    estimator's progress within (``estimator.identify``).
     """
+    say = status or silent
     est, val = record.split(fraction)
-    model = identify(record.u[est], record.y[est], record.Ts, order, **identify_options)
+    say(
+        f"identifying the order-{order} model (u1, u2 -> dP, Pavg) on the first "
+        f"{est.stop - est.start} samples"
+    )
+    model = identify(
+        record.u[est], record.y[est], record.Ts, order, status=status, **identify_options
+    )
+    say(f"validating on the other {val.stop - val.start} samples")
     fits = compare(model, record.u[val], record.y[val])
-    siso = siso_velocity_model(record, siso_order, fraction) if record.x is not None else None
+    siso = None
+    if record.x is not None:
+        say(f"identifying the order-{siso_order} SISO model (syringe velocity -> dP, App. A)")
+        siso = siso_velocity_model(record, siso_order, fraction, status=status)
     info = dict(model.meta)
     info["identification"] = {
         **info.get("identification", {}),
@@ -437,6 +478,7 @@ def identify_record(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
+        say("writing model.json and the figures")
         files["model"] = save_model(model, out / "model.json")
         files["validation"] = _validation_figure(record, val, fits, out / "validation.png")
         files["singular_values"] = _sigma_figure(model, out / "singular_values.png")

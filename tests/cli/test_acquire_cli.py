@@ -14,11 +14,11 @@ import pytest
 from conftest import small_protocol
 
 from elps.acquisition import session
-from elps.acquisition.hardware.emulator import Emulator, LinkEmulator, Uno32Emulator
+from elps.acquisition.hardware.emulator import LinkEmulator
 from elps.acquisition.loop import RunOutcome
 from elps.acquisition.protocol import load_protocol
 from elps.acquisition.session import Acquisition
-from elps.cli import acquire_main, emulate_main
+from elps.cli import acquire_main
 
 
 def test_acquire_prints_the_run_directory_and_copies_tables(tmp_path, capsys):
@@ -65,7 +65,7 @@ def test_interlock_exit_status_and_message(write_protocol, tmp_path, capsys):
     assert "Motor(s) out of range" in capsys.readouterr().err
 
 
-# --- real-time priority and the link watchdog (elps-acquire / elps-emulate flags) ----------
+# --- real-time priority (elps-acquire --rt-priority) ---------------------------------------
 
 
 def _fake_acquire(calls: list):
@@ -149,44 +149,3 @@ def test_rt_priority_outside_1_to_99_is_refused(monkeypatch, capsys, value):
         f"argument --rt-priority: expected an integer 1..99 (a SCHED_FIFO priority), got {value!r}"
         in err
     )
-
-
-@pytest.fixture
-def served(monkeypatch):
-    """``elps-emulate`` builds its real emulator, which returns at once instead of serving;
-    yields the list of emulators built (their pseudo-terminals closed afterwards)."""
-    built = []
-    monkeypatch.setattr(Emulator, "serve", lambda self: built.append(self))
-    yield built
-    for emulator in built:
-        emulator.pty.close()
-
-
-def test_emulate_forwards_watchdog_ticks_and_rt_priority(served, capsys):
-    assert emulate_main(["link", "quickstart", "--watchdog-ticks", "9", "--rt-priority", "4"]) == 0
-    assert emulate_main(["link", "quickstart"]) == 0
-    assert emulate_main(["uno32", "quickstart", "--rt-priority", "3", "--start-delay-s", "0"]) == 0
-    link, default, board = served
-    assert isinstance(link, LinkEmulator) and isinstance(board, Uno32Emulator)
-    assert (link.watchdog_ticks, link.realtime_priority) == (9, 4)
-    assert (default.watchdog_ticks, default.realtime_priority) == (2, None)  # protocol's 2
-    assert board.realtime_priority == 3
-    assert capsys.readouterr().out.split() == [link.port, default.port, board.port]
-
-
-@pytest.mark.parametrize(
-    ("argv", "expected"),
-    [
-        (["link", "--watchdog-ticks", "0"], "--watchdog-ticks: expected an integer 1..255"),
-        (["link", "--watchdog-ticks", "256"], "--watchdog-ticks: expected an integer 1..255"),
-        (["link", "--watchdog-ticks", "two"], "--watchdog-ticks: expected an integer 1..255"),
-        (["uno32", "--watchdog-ticks", "3"], "--watchdog-ticks: expected device link"),
-        (["link", "--rt-priority", "0"], "--rt-priority: expected an integer 1..99"),
-        (["uno32", "--rt-priority", "100"], "--rt-priority: expected an integer 1..99"),
-    ],
-)
-def test_emulate_refuses_bad_flag_values(served, capsys, argv, expected):
-    with pytest.raises(SystemExit) as exc:
-        emulate_main([argv[0], "quickstart", *argv[1:]])
-    assert exc.value.code == 2 and not served
-    assert f"elps-emulate: error: argument {expected}" in capsys.readouterr().err

@@ -4,6 +4,7 @@ Appendix A, figures and the command line."""
 from __future__ import annotations
 
 import json
+import re
 import warnings
 
 import numpy as np
@@ -13,10 +14,12 @@ import pytest
 import elps
 from elps.acquisition.control.design import design
 from elps.acquisition.control.model import StateSpaceModel, load_model
+from elps.acquisition.identification import estimator
 from elps.acquisition.identification.excitation import random_binary
 from elps.acquisition.identification.workflow import (
     excitation_run,
     frequency_singular_values,
+    identify_record,
     mean_syringe_velocity,
     read_record,
     settling_time_s,
@@ -43,6 +46,53 @@ def test_excitation_run_applies_the_rbs_open_loop(excitation):
     # the drives follow the input: stage speed ~ 20 mm/s per V (physics sheet)
     speed = np.diff(ds.true_x1.values) * 300
     assert np.median(speed[expected[:-1, 0] > 0]) == pytest.approx(12.0, rel=0.05)
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ({"seed": -1}, "seed: expected an integer >= 0, got -1"),
+        ({"rate_hz": 0.0}, "rate_hz: expected a positive sampling rate in Hz, got 0.0"),
+        ({"duration_s": float("nan")}, "duration_s: expected a positive record length"),
+        ({"band_hz": 200.0}, r"band_hz must be in \(0, 150\] Hz"),
+    ],
+)
+def test_excitation_run_refuses_bad_settings_before_writing(tmp_path, setting, message):
+    with pytest.raises(InputError, match=message):
+        excitation_run(tmp_path / "run", **setting)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_identify_record_says_each_step_and_listening_changes_nothing(excitation, monkeypatch):
+    record = read_record(excitation)
+    monkeypatch.setattr(estimator, "STATUS_INTERVAL_S", 0.0)  # a heartbeat every evaluation
+    lines: list[str] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        said = identify_record(record, 6, status=lines.append)
+        est = record.split(0.5)[0]
+        silent = estimator.identify(record.u[est], record.y[est], record.Ts, 6)
+    for name in ("G", "H", "C", "K"):
+        np.testing.assert_array_equal(getattr(said.model, name), getattr(silent, name))
+    steps = [line for line in lines if not re.match(r"PEM pass \d+: \d+ evaluations", line)]
+    assert steps[:3] == [
+        "identifying the order-6 model (u1, u2 -> dP, Pavg) on the first 1200 samples",
+        "subspace step (CVA, horizon 10) on 1200 samples",
+        "PEM refinement of the order-6 model from cost 2",
+    ]
+    assert steps[3].startswith("PEM pass 1: cost 2 -> ")
+    assert "validating on the other 1200 samples" in steps
+    assert "identifying the order-3 SISO model (syringe velocity -> dP, App. A)" in steps
+    # the MIMO model's pass 1 heartbeats: one per evaluation, each with the lowest cost so
+    # far, the last with the pass's result
+    pattern = r"PEM pass 1: (\d+) evaluations, lowest cost (\S+)"
+    mimo = lines[: lines.index(steps[3])]
+    beats = [(int(m[1]), float(m[2])) for m in map(re.compile(pattern).match, mimo) if m]
+    final = re.match(r"PEM pass 1: cost 2 -> (\S+) in (\d+) evaluations", steps[3])
+    assert [n for n, _ in beats] == list(range(1, int(final[2]) + 1))
+    costs = [cost for _, cost in beats]
+    assert costs == sorted(costs, reverse=True) and costs[0] == pytest.approx(2.0)
+    assert costs[-1] == pytest.approx(float(final[1]), rel=1e-5)
 
 
 def test_record_from_a_run_uses_the_raw_pressures(excitation):
