@@ -43,8 +43,9 @@ from elps.processing.flow import (
     window_peaks,
     window_table,
 )
-from elps.processing.reader import RunData, read_run
-from elps.processing.sync import fit_clock, fit_frames, to_ticks
+from elps.processing.reader import RunData, locate_run, read_run
+from elps.processing.sync import device_clock, fit_frames, to_ticks
+from elps.progress import Steps
 from elps.rundir import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -121,8 +122,8 @@ DESCRIPTIONS = {
     "Pavg_ref": "reference (P1 + P2) / 2",
     "p1": "pressure sensor 1, unfiltered",
     "p2": "pressure sensor 2, unfiltered",
-    "x1": "stage 1 position (encoder)",
-    "x2": "stage 2 position (encoder)",
+    "x1": "syringe 1 position (its linear stage's encoder)",
+    "x2": "syringe 2 position (its linear stage's encoder)",
     "valve": "1 while the valve is toggled (syringes swapped), as logged",
     "confidence": "diameter tracking confidence, 0-1",
     "inner_diameter": "inner (luminal) diameter",
@@ -310,7 +311,7 @@ def _frames_table(
     diameter: DiameterSource,
     camera_latency_s: float,
     tracker: dict[str, Any],
-    progress: bool,
+    steps: Steps,
     sync_report: dict[str, Any],
     notes: list[str],
 ) -> tuple[pd.DataFrame, dict[str, str], str]:
@@ -327,6 +328,7 @@ def _frames_table(
         frames["t_host_s"].to_numpy(),
         latency_s=camera_latency_s,
         fps=fps,
+        source=run.run_dir,
     )
     sync_report["camera_counter"] = fsync.counter.as_dict() if fsync.counter else None
     sync_report["camera"] = fsync.camera.as_dict()
@@ -353,7 +355,8 @@ def _frames_table(
         tracked = track_video(
             run.camera_dir,
             um_per_px=um_per_px or 1.0,
-            progress=None if progress else False,
+            progress=steps.enabled,
+            desc=steps.label("tracking diameter"),
             **tracker,
         )
         rows = tracked.reindex(table["video_index"].to_numpy())
@@ -414,28 +417,40 @@ def process_run(
     simulator's readout for sim runs). ``max_frame_gap_s``: longest gap between frames
     bridged when aligning the diameter with the ticks. ``tracker``: keyword arguments of
     :func:`elps.processing.diameter.track_video` (``axis``, ``roi``, ``n_lines``,
-    ``settings``). ``progress``: show progress for long videos.
+    ``settings``). ``progress``: say each step on stderr, with a bar for the tracking.
     """
     if diameter not in ("auto", "video", "truth", "none"):
         raise InputError(f"diameter: expected 'auto', 'video', 'truth' or 'none', got {diameter!r}")
+    if womersley_frequency_hz is not None and not (
+        np.isfinite(womersley_frequency_hz) and womersley_frequency_hz > 0
+    ):
+        raise InputError(
+            "womersley_frequency_hz: expected a finite frequency > 0 Hz (or None: the "
+            f"diameter's dominant frequency), got {womersley_frequency_hz!r}"
+        )
+    locate_run(path)  # a path that holds no run is refused in one line, before any step
+    steps = Steps(Path(path).resolve().name or str(path), progress)
+    steps("reading run")
     run = read_run(path)
     notes = list(run.notes)
     device_latency_s, camera_latency_s = _latencies(run, device_latency_s, camera_latency_s, notes)
     control = run.control
-    device = fit_clock(
+    steps("synchronising clocks")
+    device = device_clock(
         control["t_device_s"].to_numpy(),
         control["t_host_s"].to_numpy(),
-        name="device",
-        method="lower",
+        pacing=run.pacing,
         latency_s=device_latency_s,
+        source=run.run_dir,
     )
     sync_report: dict[str, Any] = {"device": device.as_dict()}
     t_ticks = device.to_host(control["t_device_s"].to_numpy())
     if run.truth is not None:
         sync_report["tick_error"] = _error_stats(t_ticks - run.truth["t_true_s"].to_numpy())
     frames, frame_units, source = _frames_table(
-        run, diameter, camera_latency_s, tracker or {}, progress, sync_report, notes
+        run, diameter, camera_latency_s, tracker or {}, steps, sync_report, notes
     )
+    steps("flow and shear")
     hydraulics = Hydraulics.from_protocol(run.protocol)
     valve_delay = int(run.metadata.get("command_delay_ticks") or 0)
     ticks = pd.DataFrame(
@@ -505,6 +520,7 @@ def process_run(
     if run.truth is not None:
         _add_truth(run, ticks, windows, frames, hydraulics, tick_units, window_units)
         accuracy = truth_accuracy(ticks, windows)
+    steps("trend fits")
     results = tuple(_fits(windows, fits))
     attrs = {
         "run_dir": str(run.run_dir.resolve()),
@@ -540,6 +556,7 @@ def process_run(
         units={"frames": frame_units, "ticks": tick_units, "windows": window_units},
     )
     if write:
+        steps(f"writing {OUTPUT_DIR}/")
         processed.write(out_dir)
     return processed
 

@@ -16,6 +16,7 @@ under the runs' common parent directory (or a given folder):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -28,10 +29,11 @@ import pandas as pd
 from elps.errors import InputError
 from elps.metrics.contractions import SUMMARY_UNITS
 from elps.metrics.statistics import compare_stages
-from elps.reports import figures
+from elps.reports import figures, tables
 from elps.reports.content import RunOutcome
 from elps.reports.html import cohort_html
-from elps.reports.pdf import table_page, text_pages, write_pages
+from elps.reports.pdf import Document, write_pages
+from elps.reports.style import laid_out
 
 COHORT_DIR = "cohort"
 DEFAULT_STAGES = ("no_flow", "flow")
@@ -154,34 +156,47 @@ def write_cohort_report(
         for value, row in tests.iterrows()
     ]
     (out / "cohort_tests.json").write_text(json.dumps(records, indent=1) + "\n")
-    figs = []
+    drawings = []
     if stages is not None and "frequency" in tests.index:
-        figs.append(
+        drawings.append(
             (
-                f"Contraction frequency, {stages[0]} vs {stages[1]} (Fig. 6b)",
-                figures.cohort_figure(table, *stages, p=float(tests.loc["frequency", "p"])),
+                f"Contraction frequency, {stages[0]} vs {stages[1]} (cf. Fig. 6b of Kornuta et "
+                "al.): one line per vessel, bars the mean ± SEM, the paired two-tailed p.",
+                functools.partial(
+                    figures.cohort_figure, table, *stages, p=float(tests.loc["frequency", "p"])
+                ),
             )
         )
+    figs = [(caption, laid_out(draw()), draw) for caption, draw in drawings]
     if stages is None:
         description = "Fewer than two stages common to every vessel: no tests."
     else:
         description = (
             f"{table.index.get_level_values('vessel').nunique()} vessels; paired two-tailed "
-            f"t-tests (Wilcoxon signed-rank beside them), {stages[0]} - {stages[1]}."
+            f"t-tests (Wilcoxon signed-rank beside them), {stages[0]} − {stages[1]}."
         )
     title = "ELPS cohort report"
-    shown = tests.drop(columns=["stage_a", "stage_b", "alternative"], errors="ignore")
+    shown = []
+    if len(tests):
+        shown.append(tables.tests_table(tests, "Paired tests between the stages."))
+    if len(table):
+        shown.append(tables.metrics_table(table, "Contraction metrics per vessel and stage."))
     (out / "cohort_report.html").write_text(
-        cohort_html(title, description, shown, table, figs, [str(r) for r in runs]),
+        cohort_html(title, description, shown, [f[:2] for f in figs], [str(r) for r in runs]),
         encoding="utf-8",
     )
-    pages = [*text_pages(title, [description, "", *map(str, runs)])]
-    if len(shown):
-        pages.append(table_page("Paired tests", shown.T))
-    pages += [fig for _, fig in figs]
-    if len(table):
-        pages.append(table_page("Per vessel and stage", table.T, SUMMARY_UNITS))
-    write_pages(pages, out / "cohort_report.pdf")
+    doc = Document(title)
+    doc.title(title, description)
+    for number, shown_table in enumerate(shown[:1], start=1):
+        doc.table(shown_table, number)
+    for number, (caption, fig, draw) in enumerate(figs, start=1):
+        doc.figure(fig, draw, number, caption)
+    for number, shown_table in enumerate(shown[1:], start=2):
+        doc.table(shown_table, number)
+    if runs:
+        doc.heading("Runs")
+        doc.bullets([str(r) for r in runs])
+    write_pages(doc.finish(), out / "cohort_report.pdf")
     files = tuple(
         out / name
         for name in (

@@ -5,13 +5,16 @@ PDF: :mod:`elps.reports.pdf`).
 directory's metadata and events into a :class:`RunReport`: the run summary (protocol,
 configuration, model, gains, software version, final status), the tracking errors, the
 Table 2-style contraction metrics per stage (:func:`elps.metrics.contractions.summarize_stages`),
-the trend fits, the quality warnings and the figures (:mod:`elps.reports.figures`).
-:func:`write_run_report` writes ``report.html`` and ``report.pdf`` into ``RUN_DIR/processed/``.
+the trend fits, the quality warnings, the figures (:mod:`elps.reports.figures`) and the
+tables as the reports show them (:mod:`elps.reports.tables`). :func:`write_run_report` writes
+``report.html`` and ``report.pdf`` into ``RUN_DIR/processed/``.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,14 +22,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import yaml
-from matplotlib.figure import Figure
+from matplotlib.figure import Figure, FigureBase
 
 import elps
 from elps.metrics.contractions import find_contractions, summarize_stages
 from elps.processing.pipeline import OUTPUT_DIR, ProcessedRun, process_run
-from elps.reports import figures
+from elps.progress import Steps
+from elps.reports import figures, tables
 from elps.reports.html import write_html
 from elps.reports.pdf import write_pdf
+from elps.reports.style import laid_out, number, symbols, unit_symbol
 from elps.rundir import read_events, read_metadata
 
 log = logging.getLogger(__name__)
@@ -52,22 +57,42 @@ TRACKING_RMS_LIMIT_cmH2O = 0.1
 FITS_COLUMNS = ("y", "x", "model", "selection", "n", "r2", "aicc", "rmse", "formula")
 """Columns of the fits table shown in the reports."""
 
+CONFIGURATION_SECTIONS = ("rig", "vessel", "camera", "controller", "safety")
+"""Sections of the resolved protocol the report lists at its end."""
+
+PAPER = "Kornuta et al."
+"""The paper whose figures and tables the report's follow."""
+
+
+@dataclass(frozen=True)
+class ReportFigure:
+    """A figure of the report: its ``caption``; ``figure``, drawn alone at the report's
+    figure width and laid out (the HTML page shows it); ``draw(fig=...)`` draws the same
+    figure into a given Figure or SubFigure (the PDF places it on its pages)."""
+
+    caption: str
+    figure: Figure
+    draw: Callable[..., FigureBase]
+
 
 @dataclass(frozen=True)
 class RunReport:
     """The content of one run's report.
 
+    Text is written with unit symbols (µm, cmH₂O: :func:`elps.reports.style.symbols`).
     ``summary``: label -> text, in display order. ``configuration``: the resolved protocol's
-    sections as YAML text. ``warnings``: quality warnings, each a sentence; ``notes``: the
-    processing notes. ``tracking``: :func:`~elps.reports.figures.tracking_errors`;
-    ``metrics``: ``summarize_stages`` (units in ``.attrs["units"]``); ``contractions``: one
-    row per contraction; ``fits``: the fits made (:data:`FITS_COLUMNS`); ``fits_not_made``:
-    how many the processing could not make (too few windows; ``fits.csv`` says why).
-    ``figures``: (title, Figure) pairs in display order.
+    sections as YAML text (``settings``: the same as a table). ``warnings``: quality
+    warnings, each a sentence; ``notes``: the processing notes. ``tracking``:
+    :func:`~elps.reports.figures.tracking_errors`; ``metrics``: ``summarize_stages`` (units
+    in ``.attrs["units"]``); ``contractions``: one row per contraction; ``fits``: the fits
+    made (:data:`FITS_COLUMNS`); ``fits_not_made``: how many the processing could not make
+    (too few windows; ``fits.csv`` says why). ``figures``: in display order. ``tables``: the
+    numbered tables as both formats show them (metrics, tracking errors, fits).
     """
 
     run_dir: Path
     title: str
+    subtitle: str
     summary: dict[str, str]
     configuration: str
     warnings: tuple[str, ...]
@@ -76,8 +101,24 @@ class RunReport:
     metrics: pd.DataFrame
     contractions: pd.DataFrame
     fits: pd.DataFrame
-    figures: tuple[tuple[str, Figure], ...]
+    figures: tuple[ReportFigure, ...]
+    tables: tuple[tables.Table, ...]
+    settings: tables.Table
     fits_not_made: int = 0
+
+    @property
+    def summary_table(self) -> tables.Table:
+        """The run summary as a table of label-value pairs."""
+        return tables.pairs_table(self.summary, "")
+
+    @property
+    def remarks(self) -> tuple[str, ...]:
+        """Sentences in place of what the run did not allow: no contraction metrics without
+        a diameter; fits not made when none was (the fits table notes them otherwise)."""
+        out = [tables.NO_METRICS] if self.metrics.empty else []
+        if self.fits_not_made and not len(self.fits):
+            out.append(tables.NOT_MADE.format(n=self.fits_not_made))
+        return tuple(out)
 
 
 def stage_names(metadata: dict[str, Any], ticks: pd.DataFrame) -> list[str]:
@@ -168,7 +209,7 @@ def run_summary(
         f"diag R = {_diagonal(gains.get('R'))}, runs on {gains.get('runs_on', '?')}",
         "camera": (
             f"{_fmt(float(camera.get('fps', np.nan)))} fps, "
-            f"{_fmt(float(camera.get('um_per_px', np.nan)))} um/px, "
+            f"{_fmt(float(camera.get('um_per_px', np.nan)))} µm/px, "
             f"{metadata.get('frames', 0)} frames, {metadata.get('dropped_frames', 0)} dropped"
             if camera.get("enabled", True)
             else "disabled"
@@ -236,69 +277,166 @@ def quality_warnings(
             rms = row[f"{q}_rms_error"]
             if rms > TRACKING_RMS_LIMIT_cmH2O:
                 out.append(
-                    f"stage {stage}: {q} RMS tracking error {rms:.3f} cmH2O "
-                    f"(> {TRACKING_RMS_LIMIT_cmH2O} cmH2O)"
+                    f"stage {stage}: {q} RMS tracking error {rms:.3f} cmH₂O "
+                    f"(> {TRACKING_RMS_LIMIT_cmH2O} cmH₂O)"
                 )
     return out
 
 
-def _configuration(metadata: dict[str, Any]) -> str:
+def _sections(metadata: dict[str, Any]) -> dict[str, Any]:
     protocol = metadata.get("protocol") or {}
-    sections = {
-        k: protocol[k] for k in ("rig", "vessel", "camera", "controller", "safety") if k in protocol
-    }
-    return yaml.safe_dump(sections, sort_keys=True, default_flow_style=None, width=90)
+    return {k: protocol[k] for k in CONFIGURATION_SECTIONS if k in protocol}
 
 
-def build_run_report(processed: ProcessedRun) -> RunReport:
+def _configuration(metadata: dict[str, Any]) -> str:
+    return yaml.safe_dump(_sections(metadata), sort_keys=True, default_flow_style=None, width=90)
+
+
+def _diameter_unit(processed: ProcessedRun) -> str:
+    """The unit of the diameters: the frames' (px without a calibration), else µm."""
+    if processed.attrs.get("diameter_source") == "video":
+        return processed.units.get("frames", {}).get("inner_diameter", "um")
+    return "um"
+
+
+def _figures(
+    processed: ProcessedRun,
+    names: list[str],
+    tracking: pd.DataFrame,
+    metrics: pd.DataFrame,
+    contractions: pd.DataFrame,
+) -> list[ReportFigure]:
+    unit = _diameter_unit(processed)
+    cm = unit_symbol("cmH2O")
+    rms = tracking.loc["all"]
+    drawings: list[tuple[str, Callable[..., FigureBase | None]]] = [
+        (
+            f"Pressure tracking, diameter and valve (cf. Fig. 4/5 of {PAPER}). Reference "
+            "(dashed) and measured pressure difference ΔP = P1 − P2 and mean pressure "
+            "P_{avg} = (P1 + P2)/2, the vessel's diameter and the valve state; protocol "
+            f"stages shaded. RMS tracking error over the run: ΔP {rms['dP_rms_error']:.3f} "
+            f"{cm}, P_{{avg}} {rms['Pavg_rms_error']:.3f} {cm}.",
+            functools.partial(figures.tracking_figure, processed.ticks, names, diameter_unit=unit),
+        )
+    ]
+    if len(contractions) or len(metrics):
+        t, d, _ = diameter_trace(processed)
+        complete = int(contractions["complete"].to_numpy(bool).sum())
+        drawings.append(
+            (
+                f"Inner diameter with the detected contractions: {len(contractions)} "
+                f"contractions, {complete} complete (relaxed before the next one). Onset and "
+                "end-diastolic diameter EDD, end-systole and end-systolic diameter ESD, end "
+                "of relaxation; hollow markers: incomplete contractions.",
+                functools.partial(
+                    figures.contractions_figure,
+                    t,
+                    d,
+                    contractions,
+                    processed.ticks,
+                    names,
+                    diameter_unit=unit,
+                ),
+            )
+        )
+    window_s = number(float(processed.attrs.get("window_s", np.nan)))
+    truth = " Crosses: the simulator's truth." if "true_Q_mean" in processed.windows else ""
+    drawings.append(
+        (
+            f"Window means (cf. Fig. 7 of {PAPER}) over windows of {window_s} s: flow through "
+            "the vessel Q (Eq. 9), inner diameter D, wall shear stress τ_{w} (Eq. 11)"
+            + (" and contraction frequency" if len(metrics) else "")
+            + "; the syringe positions and the valve state."
+            + truth,
+            functools.partial(
+                figures.windows_figure,
+                processed.windows,
+                processed.ticks,
+                names,
+                contractions if len(metrics) else None,
+                diameter_unit=unit,
+            ),
+        )
+    )
+    if any(f.success and f.used for f in processed.fits):
+        drawings.append(
+            (
+                f"Trend fits of the window means (cf. Fig. 8 of {PAPER}): one panel per "
+                "quantity and selection of windows, each model's curve with its R² "
+                f"(Table {2 + bool(len(metrics))}).",
+                functools.partial(figures.fits_figure, processed.windows, processed.fits),
+            )
+        )
+    return [
+        ReportFigure(caption=caption, figure=laid_out(draw()), draw=draw)
+        for caption, draw in drawings
+    ]
+
+
+def _tables(
+    processed: ProcessedRun,
+    tracking: pd.DataFrame,
+    metrics: pd.DataFrame,
+    fits: pd.DataFrame,
+    not_made: int,
+) -> list[tables.Table]:
+    out = []
+    if len(metrics):
+        out.append(
+            tables.metrics_table(
+                metrics, f"Contraction metrics per stage (cf. Table 2 of {PAPER})."
+            )
+        )
+    out.append(
+        tables.tracking_table(
+            tracking, "Pressure tracking errors per stage.", figures.START_TRANSIENT_S
+        )
+    )
+    if len(fits):
+        out.append(
+            tables.fits_table(
+                fits,
+                "Trend fits of the window means.",
+                processed.units.get("windows", {}),
+                not_made,
+            )
+        )
+    return out
+
+
+def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunReport:
     """Assemble the report of a processed run (its run directory's ``metadata.json`` and
-    ``events.jsonl`` supply the summary, configuration and events)."""
+    ``events.jsonl`` supply the summary, configuration and events). ``progress``: say the
+    steps on stderr."""
+    steps = Steps(processed.run_dir.name, progress)
     metadata = read_metadata(processed.run_dir)
     events = read_events(processed.run_dir / "events.jsonl")
     names = stage_names(metadata, processed.ticks)
     tracking = figures.tracking_errors(processed.ticks, names)
+    steps("contractions")
     metrics, contractions = stage_metrics(processed, names)
     table = processed.fits_table
     made = table[table["success"].astype(bool)] if "success" in table else table
     fits = made[[c for c in FITS_COLUMNS if c in made]] if len(made) else made
-    figs: list[tuple[str, Figure]] = [
-        (
-            "Pressure tracking, diameter and valve (Fig. 4/5)",
-            figures.tracking_figure(processed.ticks, names, tracking),
-        ),
-        (
-            "Window means: flow, diameter, wall shear stress; stages and valve (Fig. 7)",
-            figures.windows_figure(
-                processed.windows, processed.ticks, names, contractions if len(metrics) else None
-            ),
-        ),
-    ]
-    fit_fig = figures.fits_figure(processed.windows, processed.fits)
-    if fit_fig is not None:
-        figs.append(("Trend fits (Fig. 8)", fit_fig))
-    if len(contractions) or len(metrics):
-        t, d, _ = diameter_trace(processed)
-        figs.append(
-            (
-                "Diameter trace with detected contractions",
-                figures.contractions_figure(t, d, contractions, processed.ticks, names),
-            )
-        )
-    for caption, fig in figs:
-        fig.suptitle(caption, fontsize=9)
+    steps("writing report: figures")
     protocol = metadata.get("protocol") or {}
     return RunReport(
         run_dir=processed.run_dir,
         title=f"ELPS run report: {protocol.get('name', processed.run_dir.name)}",
+        subtitle=symbols(str(protocol.get("description") or "")),
         summary=run_summary(processed, metadata, names),
         configuration=_configuration(metadata),
-        warnings=tuple(quality_warnings(processed, metadata, events, tracking)),
-        notes=tuple(processed.attrs.get("notes") or ()),
+        warnings=tuple(map(symbols, quality_warnings(processed, metadata, events, tracking))),
+        notes=tuple(map(symbols, processed.attrs.get("notes") or ())),
         tracking=tracking,
         metrics=metrics,
         contractions=contractions,
         fits=fits,
-        figures=tuple(figs),
+        figures=tuple(_figures(processed, names, tracking, metrics, contractions)),
+        tables=tuple(_tables(processed, tracking, metrics, fits, len(table) - len(made))),
+        settings=tables.configuration_table(
+            _sections(metadata), "The resolved protocol's settings."
+        ),
         fits_not_made=len(table) - len(made),
     )
 
@@ -321,7 +459,7 @@ def process_and_report(run_dir: str | Path, **options: Any) -> RunOutcome:
     """Process a run (:func:`elps.processing.pipeline.process_run` with ``options``), write
     its outputs and its report into ``RUN_DIR/processed/``."""
     processed = process_run(run_dir, **{**options, "write": True})
-    report = write_run_report(processed)
+    report = write_run_report(processed, progress=options.get("progress", True))
     out = processed.run_dir / OUTPUT_DIR
     return RunOutcome(
         run_dir=processed.run_dir,
@@ -333,13 +471,19 @@ def process_and_report(run_dir: str | Path, **options: Any) -> RunOutcome:
     )
 
 
-def write_run_report(processed: ProcessedRun, out_dir: str | Path | None = None) -> RunReport:
+def write_run_report(
+    processed: ProcessedRun, out_dir: str | Path | None = None, *, progress: bool = False
+) -> RunReport:
     """Build the report and write ``report.html`` and ``report.pdf`` into ``out_dir``
-    (default ``RUN_DIR/processed``); returns the report."""
+    (default ``RUN_DIR/processed``); returns the report. ``progress``: say the steps on
+    stderr."""
     out = Path(out_dir) if out_dir is not None else processed.run_dir / OUTPUT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    report = build_run_report(processed)
+    report = build_run_report(processed, progress=progress)
+    steps = Steps(processed.run_dir.name, progress)
+    steps("writing report: HTML")
     write_html(report, out / HTML_NAME)
+    steps("writing report: PDF")
     write_pdf(report, out / PDF_NAME)
     log.info("%s: wrote %s and %s", processed.run_dir, HTML_NAME, PDF_NAME)
     return report

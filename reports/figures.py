@@ -1,18 +1,21 @@
 """Figures of a processed run and of a cohort (matplotlib, drawn off-screen).
 
-Every function returns a :class:`matplotlib.figure.Figure` built without pyplot (no global
-state, safe in worker threads); save it with ``fig.savefig(...)``. Inputs are the tables of
+Every function builds its figure without pyplot (no global state, safe in worker threads)
+in the report style (:mod:`elps.reports.style`: one width, one font, unit symbols, a legend
+above the panels where it covers no data and no label) and returns it; save it with
+``fig.savefig(...)``. ``fig``: draw into this Figure or SubFigure instead of a new one (the
+PDF places the same figure on its pages). Inputs are the tables of
 :class:`elps.processing.pipeline.ProcessedRun` (``ticks``, ``windows``, ``fits``) and of
-:mod:`elps.metrics`. Units: time s, pressure cmH2O, position mm, diameter um, flow uL/min,
-wall shear stress dyn/cm2, contraction frequency 1/min.
+:mod:`elps.metrics`. Units: time s, pressure cmH2O, syringe position mm, diameter µm, flow
+µL/min, wall shear stress dyn/cm², contraction frequency 1/min.
 
 - :func:`tracking_figure`: the paper's Fig. 4/5 -- reference and measured dP and Pavg,
-  diameter and valve state against time, with :func:`tracking_errors` per stage.
+  diameter and valve state against time; :func:`tracking_errors` per stage.
 - :func:`windows_figure`: Fig. 7 -- window means Q_mean, inner diameter and tau_w (Eq. 9,
-  11), the contraction frequency per window, the stage positions x1, x2 and the valve.
+  11), the contraction frequency per window, the syringe positions x1, x2 and the valve.
 - :func:`fits_figure`: Fig. 8 -- trend fits over the windows they used.
 - :func:`contractions_figure`: the diameter trace with the detected contractions.
-- :func:`cohort_figure`: Fig. 6b -- a value per vessel in two stages, mean +- SEM, paired p.
+- :func:`cohort_figure`: Fig. 6b -- a value per vessel in two stages, mean ± SEM, paired p.
 """
 
 from __future__ import annotations
@@ -21,9 +24,14 @@ from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
-from matplotlib.figure import Figure
+from matplotlib.axes import Axes
+from matplotlib.figure import FigureBase
+from matplotlib.lines import Line2D
+from matplotlib.transforms import offset_copy
 
 from elps.errors import InputError
+from elps.reports import style
+from elps.reports.style import mathtext, quantity, styled, target, with_unit
 
 MAX_PLOT_POINTS = 6000
 """Longest line drawn per trace: longer traces are plotted at every k-th sample (the
@@ -33,7 +41,12 @@ START_TRANSIENT_S = 1.0
 """Start of a run left out of the tracking errors, s: the pressures rise from 0 to the first
 references (about 0.5 s with the reference model's controller)."""
 
-_STAGE_SHADE = ("#f2f2f2", "#ffffff")
+STAGE_LABEL_ROWS = 3
+"""Rows the stage names above a panel may take, so that names of short stages do not run
+into each other."""
+
+_AXES_WIDTH_FRACTION = 0.86
+"""Share of the figure width the panels take (for placing the stage names before layout)."""
 
 
 def _stride(n: int) -> slice:
@@ -54,20 +67,74 @@ def stage_spans(ticks: pd.DataFrame) -> list[tuple[int, float, float]]:
     ]
 
 
-def _shade_stages(ax, spans: list[tuple[int, float, float]], names: Sequence[str], label: bool):
-    for k, (stage, start, end) in enumerate(spans):
-        ax.axvspan(start, end, color=_STAGE_SHADE[k % 2], zorder=0)
-        if label:
-            name = names[stage] if 0 <= stage < len(names) else str(stage)
-            ax.text(
-                (start + end) / 2,
-                1.01,
-                name,
-                transform=ax.get_xaxis_transform(),
-                ha="center",
-                va="bottom",
-                fontsize=7,
-            )
+def _stage_name(stage: int, names: Sequence[str]) -> str:
+    return names[stage] if 0 <= stage < len(names) else str(stage)
+
+
+def _shade_stages(ax: Axes, spans: list[tuple[int, float, float]]) -> None:
+    for k, (_, start, end) in enumerate(spans):
+        ax.axvspan(start, end, color=style.STAGE_SHADE[k % 2], zorder=0, lw=0)
+
+
+def _label_stages(
+    ax: Axes, spans: list[tuple[int, float, float]], names: Sequence[str], width_in: float
+) -> None:
+    """The stage names centred above ``ax``, each in the lowest row where it clears the
+    names before it (widths measured in the font; the panel assumed
+    :data:`_AXES_WIDTH_FRACTION` of ``width_in`` wide)."""
+    if not spans:
+        return
+    t0, t1 = spans[0][1], spans[-1][2]
+    pt_per_s = width_in * _AXES_WIDTH_FRACTION * 72.0 / max(t1 - t0, 1e-9)
+    row_end = [-np.inf] * STAGE_LABEL_ROWS
+    gap_pt = 4.0
+    for stage, start, end in spans:
+        name = _stage_name(stage, names)
+        middle = (start + end) / 2 * pt_per_s
+        half = style.text_width_pt(name, style.SMALL_PT) / 2
+        row = next(
+            (r for r, e in enumerate(row_end) if middle - half >= e + gap_pt),
+            int(np.argmin(row_end)),
+        )
+        row_end[row] = middle + half
+        ax.text(
+            (start + end) / 2,
+            1.0,
+            mathtext(name),
+            transform=offset_copy(
+                ax.get_xaxis_transform(), fig=ax.figure, y=2 + row * 9, units="points"
+            ),
+            ha="center",
+            va="bottom",
+            fontsize=style.SMALL_PT,
+            color="0.25",
+        )
+
+
+def _width_in(fig: FigureBase) -> float:
+    return fig.bbox.width / fig.dpi
+
+
+def _time_axes(axes: Sequence[Axes], t0: float, t1: float) -> None:
+    for ax in axes:
+        style.style_axes(ax)
+        if t1 > t0:
+            ax.set_xlim(t0, t1)
+    axes[-1].set_xlabel(quantity("t_s"))
+
+
+def _legend_above(fig: FigureBase, handles: Sequence) -> None:
+    """One legend for the figure, in a row above its panels (constrained layout leaves it
+    room), so that it covers no data and no label."""
+    if handles:
+        fig.legend(
+            handles=list(handles),
+            loc="outside upper center",
+            ncols=len(handles),
+            fontsize=style.SMALL_PT,
+            handlelength=1.8,
+            columnspacing=1.4,
+        )
 
 
 def tracking_errors(
@@ -99,54 +166,56 @@ def tracking_errors(
 
     rows = {}
     for stage in pd.unique(ticks["stage"]):
-        name = stage_names[int(stage)] if 0 <= int(stage) < len(stage_names) else str(stage)
-        rows[name] = row(ticks[ticks["stage"] == stage])
+        rows[_stage_name(int(stage), stage_names)] = row(ticks[ticks["stage"] == stage])
     rows["all"] = row(ticks)
     table = pd.DataFrame.from_dict(rows, orient="index")
     table.index.name = "stage"
     return table
 
 
+@styled
 def tracking_figure(
-    ticks: pd.DataFrame, stage_names: Sequence[str], errors: pd.DataFrame | None = None
-) -> Figure:
+    ticks: pd.DataFrame,
+    stage_names: Sequence[str],
+    *,
+    diameter_unit: str = "um",
+    fig: FigureBase | None = None,
+) -> FigureBase:
     """Fig. 4/5 style: dP and Pavg reference vs measured (cmH2O), the inner (and outer, and
-    true where known) diameter (um) and the valve state against time (s); the whole run's
-    RMS tracking errors in the titles (``errors`` from :func:`tracking_errors`)."""
-    errors = tracking_errors(ticks, stage_names) if errors is None else errors
-    fig = Figure(figsize=(8.0, 8.0), layout="constrained")
+    true where known) diameter (``diameter_unit``) and the valve state against time (s),
+    the protocol's stages shaded and named."""
+    fig = target(fig, 5.4)
     axes = fig.subplots(4, 1, sharex=True, height_ratios=(3, 3, 3, 1))
     s = _stride(len(ticks))
     t = ticks["t_s"].to_numpy()[s]
     spans = stage_spans(ticks)
     for ax, q in zip(axes[:2], ("dP", "Pavg"), strict=True):
-        _shade_stages(ax, spans, stage_names, label=ax is axes[0])
-        ax.plot(t, ticks[q].to_numpy()[s], color="C0", lw=0.8, label="measured")
-        ax.plot(t, ticks[f"{q}_ref"].to_numpy()[s], color="k", lw=1.0, ls="--", label="reference")
-        rms = errors.loc["all", f"{q}_rms_error"]
-        ax.set_ylabel(f"{q} (cmH2O)")
-        # above the stage names on the first axes, which sit just over its top edge
-        pad = 14 if ax is axes[0] else 4
-        ax.set_title(f"{q}: RMS tracking error {rms:.3f} cmH2O", fontsize=8, loc="right", pad=pad)
-    axes[0].legend(loc="upper left", fontsize=7)
+        _shade_stages(ax, spans)
+        handles = ax.plot(t, ticks[q].to_numpy()[s], color="C0", label="measured")
+        handles += ax.plot(
+            t, ticks[f"{q}_ref"].to_numpy()[s], color="k", lw=0.9, ls="--", label="reference"
+        )
+        ax.set_ylabel(mathtext(quantity(q)))
+    _label_stages(axes[0], spans, stage_names, _width_in(fig))
     ax = axes[2]
-    _shade_stages(ax, spans, stage_names, label=False)
-    for column, style in (
-        ("inner_diameter", {"color": "C2", "label": "inner"}),
-        ("outer_diameter", {"color": "C1", "label": "outer"}),
-        ("true_inner_diameter", {"color": "k", "ls": ":", "label": "inner (truth)"}),
+    _shade_stages(ax, spans)
+    for column, options in (
+        ("inner_diameter", {"color": "C2", "label": "inner diameter"}),
+        ("outer_diameter", {"color": "C1", "label": "outer diameter"}),
+        ("true_inner_diameter", {"color": "k", "ls": ":", "label": "inner diameter (truth)"}),
     ):
         if column in ticks and ticks[column].notna().any():
-            ax.plot(t, ticks[column].to_numpy()[s], lw=0.8, **style)
-    ax.set_ylabel("diameter (um)")
-    if ax.lines:
-        ax.legend(loc="upper left", fontsize=7)
+            handles += ax.plot(t, ticks[column].to_numpy()[s], **options)
+    ax.set_ylabel(with_unit("diameter", diameter_unit))
     ax = axes[3]
-    ax.step(t, ticks["valve"].to_numpy()[s], where="post", color="C3", lw=0.8)
-    ax.set_ylim(-0.2, 1.2)
+    _shade_stages(ax, spans)
+    ax.step(t, ticks["valve"].to_numpy()[s], where="post", color="C3")
+    ax.set_ylim(-0.25, 1.25)
     ax.set_yticks([0, 1], ["off", "on"])
     ax.set_ylabel("valve")
-    ax.set_xlabel("time (s)")
+    _time_axes(axes, t[0] if t.size else 0.0, t[-1] if t.size else 0.0)
+    fig.align_ylabels(axes)
+    _legend_above(fig, handles)
     return fig
 
 
@@ -160,56 +229,78 @@ def window_frequency(windows: pd.DataFrame, contractions: pd.DataFrame) -> np.nd
     return (hi - lo) / windows["duration_s"].to_numpy(float) * 60.0
 
 
+@styled
 def windows_figure(
     windows: pd.DataFrame,
     ticks: pd.DataFrame,
     stage_names: Sequence[str],
     contractions: pd.DataFrame | None = None,
-) -> Figure:
-    """Fig. 7 style: per window (at ``t_mid_s``) the mean flow ``Q_mean`` (uL/min, Eq. 9),
-    mean inner diameter (um) and mean wall shear stress ``tau_w`` (dyn/cm2, Eq. 11), the
-    contraction frequency per window (1/min, :func:`window_frequency`, when ``contractions``
-    are given), and the stage positions x1, x2 (mm) and the valve state from the ticks."""
+    *,
+    diameter_unit: str = "um",
+    fig: FigureBase | None = None,
+) -> FigureBase:
+    """Fig. 7 style: per window (at ``t_mid_s``) the mean flow ``Q_mean`` (µL/min, Eq. 9),
+    mean inner diameter (``diameter_unit``) and mean wall shear stress ``tau_w`` (dyn/cm²,
+    Eq. 11), the contraction frequency per window (1/min, :func:`window_frequency`, when
+    ``contractions`` are given), and the syringe positions x1, x2 (mm) with the valve state
+    from the ticks."""
     panels = [
-        ("Q_mean", "Q mean (uL/min)"),
-        ("inner_diameter", "D mean (um)"),
-        ("tau_w", "tau_w mean (dyn/cm2)"),
+        ("Q_mean", quantity("Q_mean")),
+        ("inner_diameter", quantity("inner_diameter", diameter_unit)),
+        ("tau_w", quantity("tau_w")),
     ]
     if contractions is not None:
-        panels.append(("frequency", "contractions (1/min)"))
+        panels.append(("frequency", "contractions\n(min⁻¹)"))
         windows = windows.assign(frequency=window_frequency(windows, contractions))
-    fig = Figure(figsize=(8.0, 2.0 * len(panels) + 1.6), layout="constrained")
-    axes = fig.subplots(len(panels) + 1, 1, sharex=True, height_ratios=(3,) * len(panels) + (2,))
+    fig = target(fig, 1.1 * len(panels) + 1.5)
+    axes = fig.subplots(len(panels) + 1, 1, sharex=True)
     spans = stage_spans(ticks)
     t = windows["t_mid_s"].to_numpy()
+    key: dict[str, Line2D] = {}
     for ax, (column, label) in zip(axes[:-1], panels, strict=True):
-        _shade_stages(ax, spans, stage_names, label=ax is axes[0])
-        ax.plot(t, windows[column].to_numpy(), "o-", ms=3, lw=0.8, color="C0", label="measured")
+        _shade_stages(ax, spans)
+        (key["window"],) = ax.plot(
+            t, windows[column].to_numpy(), "o-", ms=3, color="C0", label="window mean"
+        )
         truth = f"true_{column}"
         if truth in windows and windows[truth].notna().any():
-            ax.plot(t, windows[truth].to_numpy(), "x", ms=3, color="k", label="truth")
-        ax.set_ylabel(label)
-    if len(axes[0].lines) > 1:
-        axes[0].legend(loc="upper left", fontsize=7)
+            (key["truth"],) = ax.plot(
+                t, windows[truth].to_numpy(), "x", ms=4, mew=0.8, color="k", label="truth"
+            )
+        ax.set_ylabel(mathtext(label))
+    handles = list(key.values())
+    _label_stages(axes[0], spans, stage_names, _width_in(fig))
     ax = axes[-1]
+    _shade_stages(ax, spans)
     s = _stride(len(ticks))
     tt = ticks["t_s"].to_numpy()[s]
-    ax.plot(tt, ticks["x1"].to_numpy()[s], lw=0.8, color="C4", label="x1")
-    ax.plot(tt, ticks["x2"].to_numpy()[s], lw=0.8, color="C5", label="x2")
-    ax.set_ylabel("stage (mm)")
+    handles += ax.plot(tt, ticks["x1"].to_numpy()[s], color="C4", label="syringe 1")
+    handles += ax.plot(tt, ticks["x2"].to_numpy()[s], color="C9", label="syringe 2")
+    ax.set_ylabel("syringe\nposition (mm)")
     valve = ax.twinx()
-    valve.step(tt, ticks["valve"].to_numpy()[s], where="post", color="C3", lw=0.6, alpha=0.7)
-    valve.set_ylim(-0.2, 1.2)
-    valve.set_yticks([0, 1], ["valve off", "valve on"], fontsize=7)
-    ax.legend(loc="upper left", fontsize=7)
-    ax.set_xlabel("time (s)")
+    handles += valve.step(
+        tt, ticks["valve"].to_numpy()[s], where="post", color="C3", lw=0.6, label="valve"
+    )
+    valve.set_ylim(-0.25, 1.25)
+    valve.set_yticks([0, 1], ["off", "on"])
+    valve.set_ylabel("valve")
+    valve.tick_params(labelsize=style.SMALL_PT, width=0.6, length=3)
+    valve.spines["top"].set_visible(False)
+    t0 = min(tt[0] if tt.size else np.inf, t[0] if t.size else np.inf)
+    t1 = max(tt[-1] if tt.size else -np.inf, t[-1] if t.size else -np.inf)
+    _time_axes(axes, t0, t1)
+    fig.align_ylabels(axes)
+    _legend_above(fig, handles)
     return fig
 
 
-def fits_figure(windows: pd.DataFrame, fits: Sequence) -> Figure | None:
+@styled
+def fits_figure(
+    windows: pd.DataFrame, fits: Sequence, *, fig: FigureBase | None = None
+) -> FigureBase | None:
     """Fig. 8 style: one panel per fitted quantity and selection (``FitResult`` of
     :mod:`elps.processing.fits`, e.g. ``tau_w`` in ``stage ramp``): the windows used, those
-    excluded, and each successful model's curve with its R2. ``None`` when no fit
+    excluded, and each successful model's curve with its R². ``None`` when no fit
     succeeded."""
     panels: dict[tuple[str, str, str], list] = {}
     for fit in fits:
@@ -219,71 +310,96 @@ def fits_figure(windows: pd.DataFrame, fits: Sequence) -> Figure | None:
         return None
     cols = 2
     rows = int(np.ceil(len(panels) / cols))
-    fig = Figure(figsize=(8.0, 2.2 * rows + 0.4), layout="constrained")
+    fig = target(fig, 2.3 * rows)
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     by_number = windows.set_index("window")
     for ax, ((y, x, selection), group) in zip(axes[: len(panels)], panels.items(), strict=True):
+        style.style_axes(ax)
         used = by_number.loc[sorted({w for f in group for w in f.used})]
-        ax.plot(used[x], used[y], "o", ms=3, color="C0")
+        handles = ax.plot(used[x], used[y], "o", ms=3, color="C0", label="windows used")
         excluded = sorted({w for f in group for w in f.excluded})
         if excluded:
             ex = by_number.loc[excluded]
-            ax.plot(ex[x], ex[y], "o", ms=3, mfc="none", color="C7", label="excluded")
+            handles += ax.plot(
+                ex[x], ex[y], "o", ms=3, mfc="none", color="C7", label="windows excluded"
+            )
         grid = np.linspace(used[x].min(), used[x].max(), 100)
         for k, fit in enumerate(group):
-            ax.plot(
+            handles += ax.plot(
                 grid,
                 fit.predict(grid),
                 color=f"C{3 + k}",
                 lw=1.2,
-                label=f"{fit.model}, R2 = {fit.r2:.2f}",
+                label=f"{fit.model}, R² = {fit.r2:.3f}",
             )
-        ax.set_title(f"{y}, {selection}", fontsize=8)
-        ax.set_xlabel(x, fontsize=8)
-        ax.legend(fontsize=7)
-        ax.tick_params(labelsize=7)
+        ax.set_ylabel(mathtext(quantity(y)))
+        ax.set_xlabel(mathtext(quantity(x)))
+        ax.legend(
+            handles=handles,
+            title=mathtext(selection),
+            title_fontsize=style.SMALL_PT,
+            loc="lower left",
+            bbox_to_anchor=(0.0, 1.02),
+            borderaxespad=0.0,
+            ncols=2,
+            alignment="left",
+        )
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
     return fig
 
 
+@styled
 def contractions_figure(
     time_s: np.ndarray,
     diameter_um: np.ndarray,
     contractions: pd.DataFrame,
     ticks: pd.DataFrame | None = None,
     stage_names: Sequence[str] = (),
-) -> Figure:
-    """The diameter trace (um against s) annotated with each detected contraction
+    *,
+    diameter_unit: str = "um",
+    fig: FigureBase | None = None,
+) -> FigureBase:
+    """The inner diameter trace (``diameter_unit`` against s) with each detected contraction
     (:func:`elps.metrics.contractions.find_contractions`): onset and EDD (triangle up),
-    end-systole and ESD (triangle down), end of relaxation (bar); incomplete ones hollow.
-    Stages shaded from ``ticks`` when given."""
-    fig = Figure(figsize=(8.0, 3.6), layout="constrained")
+    end-systole and ESD (triangle down), end of relaxation (bar); incomplete contractions
+    hollow. Stages shaded and named from ``ticks`` when given; the key is a legend above
+    the panel."""
+    fig = target(fig, 2.7)
     ax = fig.subplots()
-    if ticks is not None:
-        _shade_stages(ax, stage_spans(ticks), stage_names, label=True)
-    s = _stride(len(time_s))
-    ax.plot(np.asarray(time_s)[s], np.asarray(diameter_um)[s], lw=0.7, color="C2")
+    style.style_axes(ax)
+    t = np.asarray(time_s, float)
+    d = np.asarray(diameter_um, float)
+    spans = stage_spans(ticks) if ticks is not None else []
+    _shade_stages(ax, spans)
+    s = _stride(len(t))
+    handles = ax.plot(t[s], d[s], lw=0.7, color="C2", label="inner diameter")
     complete = contractions["complete"].to_numpy(bool)
     for mask, fill in ((complete, None), (~complete, "none")):
         c = contractions[mask]
-        ax.plot(c["t_start"], c["EDD"], "^", ms=4, color="C0", mfc=fill)
-        ax.plot(c["t_min"], c["ESD"], "v", ms=4, color="C3", mfc=fill)
+        onset = ax.plot(c["t_start"], c["EDD"], "^", ms=4, color="C0", mfc=fill)
+        systole = ax.plot(c["t_min"], c["ESD"], "v", ms=4, color="C3", mfc=fill)
+        if fill is None:
+            onset[0].set_label("onset, EDD")
+            systole[0].set_label("end-systole, ESD")
+            handles += onset + systole
     ends = contractions["t_end"].to_numpy(float)
     ends = ends[np.isfinite(ends)]
-    end_d = np.interp(ends, time_s, diameter_um) if ends.size else ends
-    ax.plot(ends, end_d, "|", ms=8, color="k")
-    ax.set_title(
-        f"{len(contractions)} contractions ({int(complete.sum())} complete): "
-        "onset/EDD ^, end-systole/ESD v, end |",
-        fontsize=8,
-        loc="right",
+    end_d = np.interp(ends, t, d) if ends.size else ends
+    handles += ax.plot(ends, end_d, "|", ms=8, mew=1.0, color="k", label="end of relaxation")
+    handles.append(
+        Line2D([], [], ls="none", marker="^", ms=4, color="0.35", mfc="none", label="incomplete")
     )
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("inner diameter (um)")
+    if t.size:
+        ax.set_xlim(t[0], t[-1])
+    _label_stages(ax, spans, stage_names, _width_in(fig))
+    ax.set_xlabel(quantity("t_s"))
+    ax.set_ylabel(with_unit("inner diameter", diameter_unit))
+    _legend_above(fig, handles)
     return fig
 
 
+@styled
 def cohort_figure(
     table: pd.DataFrame,
     stage_a: str,
@@ -292,11 +408,13 @@ def cohort_figure(
     *,
     p: float | None = None,
     unit: str = "1/min",
-) -> Figure:
+    fig: FigureBase | None = None,
+) -> FigureBase:
     """Fig. 6b style: ``value`` of each vessel in ``stage_a`` and ``stage_b`` (lines join a
-    vessel's pair) and bars of the mean +- SEM. ``table``: one row per vessel and stage
+    vessel's pair) and bars of the mean ± SEM. ``table``: one row per vessel and stage
     (``vessel`` and ``stage`` columns or index levels, as for
-    :func:`elps.metrics.statistics.compare_stages`); ``p`` is written above the bars."""
+    :func:`elps.metrics.statistics.compare_stages`); ``p`` is written above the bars. A
+    single-column figure (:data:`elps.reports.style.COLUMN_WIDTH_IN`)."""
     flat = table.reset_index() if "vessel" in (table.index.names or []) else table
     for column in ("vessel", "stage", value):
         if column not in flat:
@@ -306,27 +424,26 @@ def cohort_figure(
         if stage not in wide:
             raise InputError(f"table: no rows of stage {stage!r}")
     wide = wide[[stage_a, stage_b]]
-    fig = Figure(figsize=(4.0, 4.0), layout="constrained")
+    fig = target(fig, 3.0, style.COLUMN_WIDTH_IN)
     ax = fig.subplots()
-    means = wide.mean()
-    sems = wide.sem()
+    style.style_axes(ax)
     ax.bar(
         [0, 1],
-        means.to_numpy(),
-        yerr=sems.to_numpy(),
-        capsize=6,
+        wide.mean().to_numpy(),
+        yerr=wide.sem().to_numpy(),
+        capsize=5,
         color=["C0", "C1"],
-        alpha=0.6,
+        alpha=0.5,
         width=0.6,
+        error_kw={"elinewidth": 0.8, "capthick": 0.8},
     )
     for _, pair in wide.iterrows():
-        ax.plot([0, 1], pair.to_numpy(), "o-", color="k", ms=3, lw=0.7)
-    ax.set_xticks([0, 1], [stage_a, stage_b])
-    ax.set_ylabel(f"{value} ({unit})")
+        ax.plot([0, 1], pair.to_numpy(), "o-", color="k", ms=3, lw=0.6)
+    ax.set_xticks([0, 1], [mathtext(stage_a), mathtext(stage_b)])
+    ax.set_ylabel(with_unit(value, unit))
     top = np.nanmax(wide.to_numpy()) if np.isfinite(wide.to_numpy()).any() else 1.0
     if p is not None:
-        ax.plot([0, 0, 1, 1], [top * 1.05, top * 1.08, top * 1.08, top * 1.05], color="k", lw=0.8)
-        ax.text(0.5, top * 1.1, f"p = {p:.3g} (n = {len(wide)})", ha="center", fontsize=8)
+        ax.plot([0, 0, 1, 1], [top * 1.05, top * 1.08, top * 1.08, top * 1.05], color="k", lw=0.7)
+        ax.text(0.5, top * 1.1, f"p = {p:.3g} (n = {len(wide)})", ha="center", fontsize=7)
         ax.set_ylim(top=top * 1.2)
-    ax.set_title(f"{value}: mean +- SEM, one line per vessel", fontsize=8)
     return fig

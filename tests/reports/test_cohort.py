@@ -70,7 +70,8 @@ def test_paired_frequency_test_and_files(tmp_path):
     assert csv.loc["frequency", "p"] == pytest.approx(ref.pvalue)
     back = pd.read_csv(tmp_path / "cohort" / "cohort_metrics.csv", index_col=["vessel", "stage"])
     assert back.loc[("seed2", "flow"), "frequency"] == FLOW[2]
-    assert len(pdf_pages_as_png(report.out_dir / "cohort_report.pdf", tmp_path / "png")) == 4
+    # a small cohort's tests, chart and table share one A4 page
+    assert len(pdf_pages_as_png(report.out_dir / "cohort_report.pdf", tmp_path / "png")) == 1
     assert chromium_images(report.out_dir / "cohort_report.html", tmp_path) == (1, 0)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 from report_runs import acquire_run
 
 from elps.cli import process_main
@@ -20,12 +21,56 @@ def runs(tmp_path_factory):
     return [acquire_run(root / f"seed{seed}", seed=seed) for seed in (1, 2)]
 
 
-def test_one_run_gets_its_html_and_pdf_report(runs, capsys):
+STEPS = (
+    "reading run",
+    "synchronising clocks",
+    "flow and shear",
+    "trend fits",
+    "writing processed/",
+    "contractions",
+    "writing report: figures",
+    "writing report: HTML",
+    "writing report: PDF",
+)
+"""What elps-process says on stderr, in order, for a run without video."""
+
+
+def test_one_run_gets_its_html_and_pdf_report_and_quiet_says_no_step(runs, capsys):
     assert process_main([str(runs[0]), "--quiet", "--window-s", "2"]) == 0
-    assert capsys.readouterr().out.strip() == f"{runs[0]}/processed/report.html"
+    captured = capsys.readouterr()
+    assert captured.out.strip() == f"{runs[0]}/processed/report.html"
+    assert not [step for step in STEPS if step in captured.err]
     out = runs[0] / "processed"
     assert (out / "report.html").read_text().startswith("<!DOCTYPE html>")
     assert (out / "report.pdf").read_bytes()[:5] == b"%PDF-"
+
+
+def test_each_step_is_said_on_stderr_as_it_starts(runs, capsys):
+    assert process_main([str(runs[1]), "--window-s", "2"]) == 0
+    captured = capsys.readouterr()
+    assert captured.out.strip() == f"{runs[1]}/processed/report.html"  # stdout: the result
+    said = [line for line in captured.err.splitlines() if line.startswith("run: ")]
+    assert [line.removeprefix("run: ") for line in said] == list(STEPS)  # run: the folder
+
+
+def test_tracking_the_video_is_a_bar_that_says_so(tmp_path, capsys):
+    from conftest import small_protocol
+
+    from elps.acquisition.session import acquire
+
+    protocol = tmp_path / "p.yaml"
+    stages = {"name": "flow", "duration_s": 2, "dP": 1, "Pavg": 3}
+    protocol.write_text(yaml.safe_dump(small_protocol(stages, camera=True)))
+    run = acquire(protocol, tmp_path / "run", progress=False).run_dir
+    process_run(run, progress=True, write=False)
+    err = capsys.readouterr().err
+    assert "run: tracking diameter: 100%" in err
+    assert "camera:" not in err
+    assert (
+        err.index("synchronising clocks")
+        < err.index("tracking diameter")
+        < err.index("flow and shear")
+    )
 
 
 def _outputs(run):

@@ -1,5 +1,7 @@
 """Per-run reports: the tracking-error statistics, the quality warnings, the diameter trace,
-the figures, and the HTML and PDF files (rendered by Chromium and pdftoppm where present)."""
+the figures, and the HTML and PDF files (rendered by Chromium and pdftoppm where present);
+what a reader sees: legends clear of labels and data, units with their symbols, A4 pages
+holding tables together, figures of one width, empty rows that say why."""
 
 from __future__ import annotations
 
@@ -10,12 +12,16 @@ import re
 import numpy as np
 import pandas as pd
 import pytest
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.text import Text
 from rendering import chromium_images, pdf_pages_as_png
 from report_runs import acquire_run
 
 from elps.errors import InputError
+from elps.metrics.contractions import SUMMARY_UNITS
 from elps.processing.pipeline import process_run
-from elps.reports import figures
+from elps.reports import figures, style, tables
 from elps.reports.content import (
     build_run_report,
     diameter_trace,
@@ -23,7 +29,7 @@ from elps.reports.content import (
     write_run_report,
 )
 from elps.reports.html import run_html
-from elps.reports.pdf import run_pages
+from elps.reports.pdf import A4_IN, Document, run_pages
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +41,41 @@ def processed(tmp_path_factory):
 @pytest.fixture(scope="module")
 def written(processed):
     return write_run_report(processed)
+
+
+@pytest.fixture(scope="module")
+def pages(written):
+    return run_pages(written)
+
+
+ASCII_UNITS = re.compile(r"(?<![\w/.])(um|uL/min|uL|cmH2O|dyn/cm2)(?!\w)")
+"""Unit names as stored (ASCII) standing as words: a report writes their symbols."""
+
+
+def _visible_text(html: str) -> str:
+    return re.sub(r"<[^>]+>", " ", re.sub(r'src="data:[^"]*"', "", html))
+
+
+def _texts(fig) -> list[Text]:
+    return [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+
+
+def _drawn(fig):
+    FigureCanvasAgg(fig).draw()
+    return fig.canvas.get_renderer()
+
+
+def _legend_clearances(fig) -> list[str]:
+    """What the figure's legend overlaps: panels or texts (other than its own), by name."""
+    renderer = _drawn(fig)
+    (legend,) = fig.legends
+    box = legend.get_window_extent(renderer).shrunk(0.98, 0.9)
+    own = set(legend.get_texts()) | {legend.get_title()}
+    hits = [f"panel {k}" for k, ax in enumerate(fig.axes) if box.overlaps(ax.bbox)]
+    for text in _texts(fig):
+        if text not in own and box.overlaps(text.get_window_extent(renderer)):
+            hits.append(repr(text.get_text()))
+    return hits
 
 
 def test_tracking_errors_per_stage_by_hand():
@@ -135,15 +176,17 @@ def test_report_content(processed):
     assert report.summary["camera"] == "disabled"
     assert report.metrics.index.tolist() == ["no_flow", "flow"]
     assert "passive_diameter_um" in report.configuration
-    assert [caption.split(" (Fig")[0] for caption, _ in report.figures][:2] == [
-        "Pressure tracking, diameter and valve",
-        "Window means: flow, diameter, wall shear stress; stages and valve",
-    ]
+    captions = [f.caption for f in report.figures]
+    assert captions[0].startswith("Pressure tracking, diameter and valve")
+    assert captions[1].startswith("Inner diameter with the detected contractions")
+    assert captions[2].startswith("Window means")
+    assert "RMS tracking error over the run: ΔP" in captions[0]
+    assert f"{len(report.contractions)} contractions" in captions[1]
     # only the fits made are tabled; the others are counted (fits.csv keeps their reasons)
     made = processed.fits_table["success"].astype(bool)
     assert len(report.fits) == made.sum() and report.fits_not_made == (~made).sum()
     assert report.fits_not_made > 0  # single-window stages cannot be fitted
-    assert f"{report.fits_not_made} fit(s) not made" in run_html(report)
+    assert f"{report.fits_not_made} trend fit(s) not made" in run_html(report)
 
 
 def test_contractions_figure_marks_every_contraction():
@@ -176,7 +219,8 @@ def test_html_is_self_contained_and_loads_in_chromium(written, processed, tmp_pa
     assert "http" not in html.replace("http-equiv", "")
     for label in written.summary:
         assert f"<th>{label}</th>" in html
-    assert "<th>frequency [1/min]</th>" in html and "<th>EDD [um]</th>" in html
+    assert "<th>contraction frequency (min⁻¹)</th>" in html
+    assert "<th>end-diastolic diameter EDD (µm)</th>" in html
     images, broken = chromium_images(processed.run_dir / "processed" / "report.html", tmp_path)
     assert (images, broken) == (len(written.figures), 0)
 
@@ -188,3 +232,144 @@ def test_pdf_renders_every_page(written, processed, tmp_path):
     pages = pdf_pages_as_png(pdf, tmp_path / "pages")
     assert len(pages) == expected
     assert all(p.stat().st_size > 1000 for p in pages)
+
+
+def _stages(durations_s: list[float], rate_hz: float = 20.0) -> pd.DataFrame:
+    stage = np.repeat(np.arange(len(durations_s)), (np.array(durations_s) * rate_hz).astype(int))
+    return pd.DataFrame({"stage": stage, "t_s": np.arange(stage.size) / rate_hz})
+
+
+def test_contractions_legend_is_a_real_legend_clear_of_stage_names_and_data():
+    # the quickstart's stages, and two short ones whose names cannot sit side by side
+    names = ["constant", "step", "ramp", "sines", "harmonics", "table", "short_a", "short_b"]
+    ticks = _stages([6, 6, 8, 8, 6, 6, 0.5, 0.5])
+    t = np.linspace(0, ticks["t_s"].iloc[-1], 800)
+    d = 600 + 40 * np.sin(t)
+    contractions = pd.DataFrame(
+        {
+            "t_start": [2.0, 9.0],
+            "t_min": [3.0, 10.0],
+            "t_end": [5.0, np.nan],
+            "EDD": [640.0, 630.0],
+            "ESD": [560.0, 570.0],
+            "complete": [True, False],
+        }
+    )
+    fig = figures.contractions_figure(t, d, contractions, ticks, names)
+    (legend,) = fig.legends
+    assert [x.get_text() for x in legend.get_texts()] == [
+        "inner diameter",
+        "onset, EDD",
+        "end-systole, ESD",
+        "end of relaxation",
+        "incomplete",
+    ]
+    assert [h.get_marker() for h in legend.legend_handles][1:] == ["^", "v", "|", "^"]
+    assert _legend_clearances(fig) == []
+    renderer = fig.canvas.get_renderer()
+    labels = [x for x in fig.axes[0].texts if x.get_text() in names]
+    assert sorted(x.get_text() for x in labels) == sorted(names)
+    boxes = [x.get_window_extent(renderer) for x in labels]
+    clashes = [
+        (labels[i].get_text(), labels[j].get_text())
+        for i in range(len(boxes))
+        for j in range(i + 1, len(boxes))
+        if boxes[i].overlaps(boxes[j])
+    ]
+    assert clashes == []
+    title = fig.axes[0].get_title(loc="right") + fig.axes[0].get_title()
+    assert "^" not in title and "contractions" not in title  # no ASCII key any more
+
+
+def test_every_report_figure_has_one_width_and_a_legend_clear_of_everything(written):
+    for fig in written.figures:
+        assert fig.figure.get_figwidth() == pytest.approx(style.FIGURE_WIDTH_IN)
+        assert _legend_clearances(fig.figure) == [], fig.caption
+        sizes = {x.get_fontsize() for x in _texts(fig.figure)}
+        assert sizes <= {style.FONT_PT, style.SMALL_PT}, fig.caption
+        families = {x.get_fontfamily()[0] for x in _texts(fig.figure)}
+        assert families == {style.FONT_FAMILY}, fig.caption
+
+
+def test_syringe_position_is_not_called_stage(written):
+    windows = next(f for f in written.figures if f.caption.startswith("Window means"))
+    labels = [ax.get_ylabel() for ax in windows.figure.axes]
+    assert "syringe\nposition (mm)" in labels
+    assert not [x for x in labels if "stage" in x]
+
+
+def test_units_are_written_with_their_symbols_in_html_and_pdf(written, processed, pages):
+    html = _visible_text((processed.run_dir / "processed" / "report.html").read_text())
+    assert "µm" in html and "cmH₂O" in html and "min⁻¹" in html
+    assert ASCII_UNITS.findall(html) == []
+    pdf = " ".join(x.get_text() for page in pages for x in _texts(page))
+    assert "µm" in pdf and "cmH₂O" in pdf and "dyn/cm²" in pdf  # the figures' labels too
+    assert ASCII_UNITS.findall(pdf) == []
+
+
+def test_passive_diameter_and_tone_say_why_they_are_empty(written, processed):
+    table = written.tables[0]
+    rows = {row[0]: row[1:] for row in table.rows}
+    for label in ("passive diameter (µm) ᵃ", "tone = 1 − EDD / passive diameter ᵃ"):
+        assert set(rows[label]) == {tables.NO_VALUE}
+    assert any("passive (Ca²⁺-free) stage" in n for n in table.notes)
+    html = (processed.run_dir / "processed" / "report.html").read_text()
+    assert "passive (Ca²⁺-free) stage" in html
+    # with a passive diameter the rows hold values and no note says otherwise
+    metrics = written.metrics.assign(passive_diameter=700.0, tone=0.1)
+    metrics.attrs["units"] = dict(SUMMARY_UNITS)
+    given = tables.metrics_table(metrics, "")
+    assert not any("passive" in n for n in given.notes)
+    assert ("passive diameter (µm)", "700", "700") in given.rows
+
+
+def test_pdf_is_a4_throughout_with_a_typeset_first_page_and_tables_together(written, pages):
+    pdf = (written.run_dir / "processed" / "report.pdf").read_bytes()
+    boxes = re.findall(rb"/MediaBox \[\s*([\d.\s]+?)\s*\]", pdf)
+    assert len(boxes) == len(pages)
+    for box in boxes:
+        assert [float(v) for v in box.split()] == pytest.approx([0, 0, *np.multiply(A4_IN, 72)])
+    first = _texts(pages[0])
+    assert not [x for x in first if "monospace" in x.get_fontfamily()]
+    title = next(x for x in first if x.get_text() == written.title)
+    assert title.get_fontsize() == style.TITLE_PT
+    assert set(written.summary) <= {x.get_text() for x in first}  # a cell per label
+
+    def page_of(text: str) -> int:
+        return next(k for k, page in enumerate(pages) if text in map(Text.get_text, _texts(page)))
+
+    # tables share pages with the summary or a figure: no small table alone on a page
+    assert page_of("Table 1.") == page_of("Run summary") == 0
+    assert page_of("Table 2.") == 0 or pages[page_of("Table 2.")].findobj(Axes)
+    assert len(pages) <= 4
+    captions = [x.get_text() for page in pages for x in _texts(page)]
+    assert [c for c in captions if c.startswith("Figure ")] == [
+        f"Figure {k}." for k in range(1, len(written.figures) + 1)
+    ]
+
+
+def test_long_tables_continue_and_wide_ones_split_with_their_row_labels():
+    long = tables.Table("Long.", ("name", "value"), tuple((f"row {k}", str(k)) for k in range(150)))
+    doc = Document("footer")
+    doc.new_page()
+    doc.table(long, 1)
+    pages = doc.finish()
+    assert len(pages) == 3
+    cells = [x.get_text() for page in pages for x in _texts(page)]
+    assert [c for c in cells if c.startswith("row ")] == [f"row {k}" for k in range(150)]
+    assert cells.count("Long. Continued.") == 2 and cells.count("name") == 3
+    assert "page 3 of 3" in cells
+    two = Document("footer")
+    two.new_page()
+    two.table(long, 1, columns=2)
+    assert len(two.finish()) == 2  # side by side: half the pages
+    wide = tables.Table(
+        "Wide.", ("", *(f"stage_{k}" for k in range(30))), (("EDD (µm)", *["612.5"] * 30),)
+    )
+    doc = Document("footer")
+    doc.new_page()
+    doc.table(wide)
+    cells = [x.get_text() for x in _texts(doc.finish()[0])]
+    parts = [c for c in cells if c.startswith("Wide. Part")]
+    assert len(parts) >= 3 and cells.count("EDD (µm)") == len(parts)
+    assert sorted(c for c in cells if c.startswith("stage_")) == sorted(wide.header[1:])
