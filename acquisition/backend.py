@@ -52,6 +52,9 @@ class Backend(ABC):
     name: str = "backend"
     #: ticks between a command and the tick it takes effect (0: at once, as in the simulator)
     command_delay_ticks: int = 0
+    #: how the device ticks, known once ``open`` has returned (``elps.rundir.PACINGS``):
+    #: "realtime" or "lockstep"; None where both clocks are simulated (the simulator)
+    pacing: str | None = None
     truth_columns: Sequence[Column] = ()
     frame_truth_columns: Sequence[Column] = ()
 

@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 FLUSH_INTERVAL_S = 0.5
+PACINGS = ("realtime", "lockstep")
+"""Values of the metadata's ``pacing`` (hardware runs): ``realtime``, the device ticks on its
+own timer and the host clock follows the rig; ``lockstep``, the device (an emulator) ticks as
+soon as the host has answered, so its clock is simulated time that the host clock does not
+follow (processing then times the ticks by the device clock)."""
 
 
 @dataclass(frozen=True)
@@ -259,6 +264,12 @@ class RunWriter:
         """Flush every table."""
         for table in self._tables:
             table.flush()
+
+    def update_metadata(self, **keys: Any) -> None:
+        """Add ``keys`` to the metadata and rewrite it at once (atomically), for what is only
+        known once the run is under way (the device's ``pacing``, from its handshake)."""
+        self.metadata.update(keys)
+        write_json_atomic(self.run_dir / "metadata.json", self.metadata)
 
     def finish(self, status: str, reason: str | None = None, **summary: Any) -> None:
         """Close the tables and record the final status, reason and summary figures."""

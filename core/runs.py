@@ -33,15 +33,18 @@ def _variables(
 def open_run(path: str | Path) -> xr.Dataset:
     """Open a run directory as an xarray.Dataset.
 
-    Dimension ``time`` (the control ticks; coordinate ``time`` = host time in s since the
-    run's start) holds the control stream: ``dP``, ``Pavg``, ``dP_ref``, ``Pavg_ref``,
-    ``u1``, ``u2``, ``x1``, ``x2``, ``p1``, ``p2``, ``valve`` and the rest of
-    docs/run_directory.md; simulated runs add the ground truth as ``true_*`` variables.
-    Dimension ``frame`` holds the camera frames: ``frame_time`` (host time, s),
+    Dimension ``time`` holds the control stream, one row per tick: ``dP``, ``Pavg``,
+    ``dP_ref``, ``Pavg_ref``, ``u1``, ``u2``, ``x1``, ``x2``, ``p1``, ``p2``, ``valve`` and the
+    rest of docs/run_directory.md; simulated runs add the ground truth as ``true_*``
+    variables. Its coordinate ``time`` is the host time in s since the run's start, except for
+    a lockstep rehearsal (attr ``pacing``), whose host clock did not follow the device: there
+    it is the device time since the first tick, and the host times are the variable
+    ``t_host_s``. Dimension ``frame`` holds the camera frames: ``frame_time`` (host time, s),
     ``frame_camera_time`` and ``frame_index`` (frame counter; its gaps are dropped frames).
     Every variable has ``units`` in its attrs. The dataset's attrs carry the run's status,
-    reason, backend, seed, the run directory, and the full ``metadata`` and ``events`` as
-    JSON strings. A run still being written, or killed, opens with what reached the disk.
+    reason, backend, seed, ``pacing`` (``lockstep``, ``realtime``, or "" for simulated runs),
+    the run directory, and the full ``metadata`` and ``events`` as JSON strings. A run still
+    being written, or killed, opens with what reached the disk.
     """
     run_dir = Path(path)
     meta = read_metadata(run_dir)
@@ -55,13 +58,17 @@ def open_run(path: str | Path) -> xr.Dataset:
             log.warning("%s: truth table shorter than the control stream", run_dir)
         truth = truth.iloc[:m].reindex(range(n))
         data.update(_variables(truth, t_units, "time", prefix="true_"))
-    coords: dict[str, xr.Variable] = {
-        "time": xr.Variable(
-            "time",
-            control["t_host_s"].to_numpy(),
-            attrs={"units": "s", "long_name": "host time since start"},
-        )
-    }
+    if meta.get("pacing") == "lockstep" and n:
+        # The host clock of a lockstep rehearsal did not follow the device: the device's
+        # clock is the run's, and the host times stay beside it.
+        data["t_host_s"] = xr.Variable("time", control["t_host_s"].to_numpy(), {"units": "s"})
+        device = control["t_device_s"].to_numpy()
+        time = xr.Variable("time", device - device[0], {"units": "s"})
+        time.attrs["long_name"] = "device time since the first tick (lockstep run)"
+    else:
+        time = xr.Variable("time", control["t_host_s"].to_numpy(), {"units": "s"})
+        time.attrs["long_name"] = "host time since start"
+    coords: dict[str, xr.Variable] = {"time": time}
     frames_path = run_dir / "camera" / "frames"
     if frames_path.with_suffix(".json").exists():
         frames, f_units = read_table(frames_path)
@@ -83,6 +90,7 @@ def open_run(path: str | Path) -> xr.Dataset:
         status=str(meta.get("status")),
         reason=str(meta.get("reason") or ""),
         backend=str(meta.get("backend")),
+        pacing=str(meta.get("pacing") or ""),
         seed=int(meta.get("seed", 0)),
         loop_rate_hz=float(meta.get("loop_rate_hz", np.nan)),
         metadata=json.dumps(meta),

@@ -24,18 +24,30 @@ whose intercept is the clock offset and whose slope is the clock rate (offset an
 The fixed latencies cannot be seen in the timestamps (a constant delay is
 indistinguishable from a clock offset), so they are inputs: the link's and the camera's
 known minimum delays. Residuals are reported for every fit (:class:`ClockFit`).
+
+A fit only makes sense for clocks that run together, so :func:`fit_clock` refuses one whose
+rate (host seconds per clock second) is further than :data:`MAX_RATE_ERROR` from 1
+(:class:`ClockRateError`): such a line would silently squeeze or stretch the run. It is the
+mark of a device that was not paced in real time: a lockstep emulator, which ticks as soon as
+the host has answered, so that 40 s of its clock pass in 3 s of the host's. Such a run says so
+in its metadata (``pacing: lockstep``, docs/run_directory.md), and :func:`device_clock` then
+times its ticks by the device clock instead (the simulated rig's time, the truth for its
+control data); its host-stamped camera frames, if any, cannot be placed on that clock
+(the reader ignores them, :mod:`elps.processing.reader`).
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linprog
 from scipy.stats import siegelslopes
 
 from elps.errors import InputError
+from elps.rundir import PACINGS
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +59,17 @@ _ENVELOPE_BINS = 4096
 REGULAR_JITTER_FRACTION = 0.25
 """Camera timestamps whose jitter about the frame-counter line exceeds this fraction of the
 frame period are not taken as a free-running camera: raw timestamps are used instead."""
+MAX_RATE_ERROR = 0.05
+"""Largest accepted |rate - 1| of a clock fit (5 %). Crystals differ by tens of ppm, ceramic
+resonators by about 0.5 %, an uncalibrated RC oscillator by a few percent (which the fit
+corrects); a real-time emulator keeps its clock with the wall clock (4 ppm over a 40 s
+rehearsal with 125 overruns on the busy 2-core development VM), while a lockstep emulator's
+runs 10-30 times as fast as the host's."""
+
+
+class ClockRateError(InputError):
+    """A clock fit whose rate is too far from the host clock's (:data:`MAX_RATE_ERROR`): the
+    clocks did not run together."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +83,9 @@ class ClockFit:
     arrival minus the fitted line, s, over the inliers: ``residual_median_s``,
     ``residual_rms_s`` (about the line), ``residual_p99_s``, ``residual_min_s``,
     ``residual_max_s``; ``n_points`` used, ``n_outliers`` rejected. ``clock_unit``: "s", or
-    "frame" for a frame counter (then ``rate`` is the frame period, s).
+    "frame" for a frame counter (then ``rate`` is the frame period, s). ``method``
+    ``"device"`` (:meth:`device_time`) is no fit: the clock itself is the time base, and the
+    residuals are NaN.
     """
 
     name: str
@@ -77,6 +102,36 @@ class ClockFit:
     residual_min_s: float
     residual_max_s: float
     clock_unit: str = "s"
+
+    @classmethod
+    def device_time(
+        cls,
+        clock_s: np.ndarray,
+        host_s: np.ndarray,
+        *,
+        name: str = "device",
+        latency_s: float = 0.0,
+    ) -> ClockFit:
+        """The clock as the time base (a lockstep run, whose host clock does not follow it):
+        rate 1, the first reading at its arrival (both (n,) s, in order); :meth:`to_host`
+        then subtracts ``latency_s`` as for a fit."""
+        x, y = _checked(clock_s, host_s, name)
+        nan = float("nan")
+        return cls(
+            name=name,
+            method="device",
+            clock_ref_s=float(x[0]),
+            host_ref_s=float(y[0]),
+            rate=1.0,
+            latency_s=float(latency_s),
+            n_points=int(x.size),
+            n_outliers=0,
+            residual_median_s=nan,
+            residual_rms_s=nan,
+            residual_p99_s=nan,
+            residual_min_s=nan,
+            residual_max_s=nan,
+        )
 
     def line(self, clock_s: np.ndarray | float) -> np.ndarray:
         """The fitted line at clock readings ``clock_s`` (host s, latency not removed)."""
@@ -162,6 +217,8 @@ def fit_clock(
     outlier_mad: float = 8.0,
     min_scale_s: float = 1e-6,
     clock_unit: str = "s",
+    max_rate_error: float | None = MAX_RATE_ERROR,
+    source: str | Path | None = None,
 ) -> ClockFit:
     """Fit host arrival times ``host_s`` against a clock's readings ``clock_s`` (both (n,) s).
 
@@ -172,7 +229,9 @@ def fit_clock(
     only early ones (a delay cannot be negative; long delays are legitimate), for
     ``robust_ls`` both sides. ``latency_s``: the fixed part of the delay (s), subtracted by
     :meth:`ClockFit.to_host`. ``clock_unit``: "s", or "frame" when ``clock_s`` is a frame
-    counter. Non-finite pairs are ignored.
+    counter. Non-finite pairs are ignored. A clock in seconds whose fitted rate differs from
+    1 by more than ``max_rate_error`` (None: any rate) raises :class:`ClockRateError`, naming
+    ``source`` (the run) when given.
     """
     if method not in ("lower", "robust_ls"):
         raise InputError(f"method: expected 'lower' or 'robust_ls', got {method!r}")
@@ -189,6 +248,15 @@ def fit_clock(
         a, b = _lower_envelope(xi, ri)
     else:
         b, a = np.polyfit(xi, ri, 1)
+    rate = float(slope + b)
+    if clock_unit == "s" and max_rate_error is not None and abs(rate - 1.0) > max_rate_error:
+        where = f"{source}: " if source is not None else ""
+        raise ClockRateError(
+            f"{where}{name} clock: {np.ptp(x):.4g} s of it passed in {np.ptp(y):.4g} s of host "
+            f"time (rate {rate:.4g} host s per clock s); real clocks differ by parts per "
+            f"million, so the two did not run together (accepted: within "
+            f"{max_rate_error:.0%} of 1), and fitting one onto the other would squeeze the run"
+        )
     residual = ri - (a + b * xi)
     n_out = int((~inlier).sum())
     if n_out:
@@ -198,7 +266,7 @@ def fit_clock(
         method=method,
         clock_ref_s=x_ref,
         host_ref_s=float(intercept + a),
-        rate=float(slope + b),
+        rate=rate,
         latency_s=float(latency_s),
         n_points=int(inlier.sum()),
         n_outliers=n_out,
@@ -209,6 +277,40 @@ def fit_clock(
         residual_max_s=float(residual.max()),
         clock_unit=clock_unit,
     )
+
+
+def device_clock(
+    t_device_s: np.ndarray,
+    t_host_s: np.ndarray,
+    *,
+    pacing: str | None,
+    latency_s: float = 0.0,
+    source: str | Path = "run",
+) -> ClockFit:
+    """The control stream's tick times: the device clock ``t_device_s`` against the host
+    arrivals ``t_host_s`` (both (n,) s) of the run ``source``, by the run's ``pacing``.
+
+    ``"lockstep"``: the device ticked as soon as the host had answered (an emulator), so its
+    clock is simulated time that the host clock did not follow; the ticks are timed by the
+    device clock (:meth:`ClockFit.device_time`). ``"realtime"``, or None (simulated runs, and
+    runs recorded before the pacing was): the lower envelope (:func:`fit_clock`), refused
+    with an :class:`ClockRateError` that says what to do when the clocks did not run together.
+    ``latency_s``: the link's fixed delay, s.
+    """
+    if pacing not in (None, *PACINGS):
+        raise InputError(f"{source}: pacing {pacing!r}; expected one of {', '.join(PACINGS)}")
+    if pacing == "lockstep":
+        return ClockFit.device_time(t_device_s, t_host_s, latency_s=latency_s)
+    try:
+        return fit_clock(t_device_s, t_host_s, name="device", latency_s=latency_s, source=source)
+    except ClockRateError as exc:
+        raise ClockRateError(
+            f"{exc}. A device on its own timer cannot do that: if this is a rehearsal through "
+            "elps-emulate without --realtime (lockstep) recorded before runs recorded their "
+            f'pacing, add "pacing": "lockstep" to {Path(source) / "metadata.json"} and process '
+            "it again, or record it again; otherwise check the device's clock (t_us must count "
+            "microseconds)"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -254,13 +356,15 @@ def fit_frames(
     *,
     latency_s: float = 0.0,
     fps: float | None = None,
+    source: str | Path | None = None,
 ) -> FrameSync:
     """Synchronise camera frames (module docstring): counter -> camera time -> host time.
 
     ``frame_index``, ``t_camera_s``, ``t_arrival_s``: (n,) frame counter, camera timestamp
     (s) and host arrival time (s) of the frames that arrived. ``latency_s``: the camera's
     fixed exposure-to-arrival delay, s. ``fps``: nominal frame rate, for the free-running
-    check (default: from the timestamps).
+    check (default: from the timestamps). ``source``: the run, named in errors (a camera
+    clock that did not run with the host's is a :class:`ClockRateError`).
     """
     index = np.asarray(frame_index, float)
     dropped = dropped_frame_count(index)
@@ -279,7 +383,9 @@ def fit_frames(
         counter = None
     else:
         exposure = counter.line(index)
-    camera = fit_clock(exposure, t_arrival_s, name="camera", method="lower", latency_s=latency_s)
+    camera = fit_clock(
+        exposure, t_arrival_s, name="camera", method="lower", latency_s=latency_s, source=source
+    )
     return FrameSync(counter=counter, camera=camera, dropped_frames=dropped)
 
 

@@ -5,18 +5,26 @@ Each emulator opens a pseudo-terminal pair and answers on its device side as the
 would, so ``elps-acquire ... --backend uno32|link --port /dev/pts/N`` goes end to end through
 pyserial and a real serial device file (``elps-emulate uno32|link PROTOCOL`` prints the port).
 The physics is ``sim.backend.SimBackend`` with the protocol's rig, vessel, loop rate
-and seed (no camera), stepped once per device tick, so that a run over the emulator compares
-tick for tick with an in-process run of the same seed.
+and seed (no camera), stepped once per device tick (a late real-time emulator runs it on,
+below), so that a run over the emulator compares tick for tick with an in-process run of the
+same seed.
 
 Timing: ``realtime=True`` ticks on a timer at the loop rate, as the firmware does; by default
 (lockstep) a tick starts as soon as the input it needs has arrived (the uno32 board's next
 pair; the link device's command for the previous sample, or after ``lockstep_timeout_s``), so
 tests run faster than real time. Either way the simulated rig does not move while the
 firmware waits before its first tick (the board's 3 s start delay is wall-clock only).
+A lockstep emulator's clock is simulated time that the host clock does not follow, so it
+says so: the link emulator by ``HELLO_FLAG_LOCKSTEP`` in HELLO_ACK (link protocol 1.1), the
+uno32 emulator by a status line ``Pacing: lockstep`` (``realtime`` on a timer); the host
+records it as the run's ``pacing`` and processing times such a run by its device clock.
 A real-time link emulator that falls behind its timer (the machine is busy: it is a process,
 not a timer interrupt) does what docs/link_protocol.md asks of a tick handler that overran:
 when a sample goes out more than half a tick late, the next tick comes one period after it
-(not at once, which would leave the host no time to answer) and carries OVERRUN.
+(not at once, which would leave the host no time to answer) and carries OVERRUN. Meanwhile
+the rig runs on (a real one does not wait for its firmware), so that the device clock keeps
+with the wall clock to within a tick however busy the machine: its samples then skip the
+ticks it missed, and only a run without overruns equals the in-process one tick for tick.
 
 Faults (``Fault.parse('kind@tick[:arg]')``), injected at device tick ``tick``:
 
@@ -43,6 +51,7 @@ import fcntl
 import gc
 import json
 import logging
+import math
 import os
 import select
 import struct
@@ -62,6 +71,7 @@ from elps.acquisition.config import CameraConfig
 from elps.acquisition.control.c_header import FirmwareGains, format_header, parse_header
 from elps.acquisition.control.mpc import MovingAverage
 from elps.acquisition.hardware.link import (
+    HELLO_FLAG_LOCKSTEP,
     PROTOCOL_VERSION,
     RESET_OTHER,
     RESET_POWER_ON,
@@ -85,7 +95,7 @@ from elps.acquisition.hardware.link import (
     parse_message,
 )
 from elps.acquisition.hardware.scheduling import realtime_scheduling, restore_scheduling
-from elps.acquisition.hardware.uno32 import DONE
+from elps.acquisition.hardware.uno32 import DONE, PACING_LINE
 from elps.acquisition.loop import check_interlocks
 from elps.acquisition.protocol import Protocol
 from elps.acquisition.sensors import HSC_COUNTS, hsc_pressure
@@ -131,6 +141,10 @@ class Fault:
             raise InputError(
                 f"--fault {spec!r}: kind must be one of {', '.join(FAULT_KINDS)} and the "
                 "tick a non-negative integer"
+            )
+        if fault.arg is not None and not 0 < fault.arg < math.inf:
+            raise InputError(
+                f"--fault {spec!r}: ARG must be a finite number > 0 (garbage: bytes, stall: s)"
             )
         return fault
 
@@ -392,6 +406,8 @@ class LinkEmulator(Emulator):
         self._overrun = 0
         self._bad_frame = False
         self._t_start = 0.0
+        self._t_origin = 0.0
+        self._rig_ticks = 0
 
     def _serve(self) -> None:
         self._boot(RESET_POWER_ON)
@@ -434,9 +450,12 @@ class LinkEmulator(Emulator):
             if self._running:
                 self._running = False
                 self._safe(self._seq, "HELLO during a run")
+            # answer in the host's minor version: a 1.0 host gets the 1.0 layout, no flags
+            minor = min(msg.version_minor, PROTOCOL_VERSION[1])
             self.pty.write(
                 HelloAck(
-                    *PROTOCOL_VERSION,
+                    PROTOCOL_VERSION[0],
+                    minor,
                     round(self.protocol.loop_rate_hz * 1000),
                     round(rig.encoder_resolution_um * 1000),
                     round(rig.sensor_range_psi * 1000),
@@ -444,6 +463,7 @@ class LinkEmulator(Emulator):
                     round(rig.dac_range_V * 1000),
                     self.watchdog_ticks,
                     FIRMWARE_ID,
+                    0 if self.realtime or minor == 0 else HELLO_FLAG_LOCKSTEP,
                 ).frame()
             )
         elif isinstance(msg, Start):
@@ -468,7 +488,8 @@ class LinkEmulator(Emulator):
     def _tick(self) -> None:
         k = self._seq
         if k == 0:
-            self._t_start = time.monotonic()
+            self._t_start = self._t_origin = time.monotonic()
+            self._rig_ticks = 0
         else:
             if self.realtime:
                 self._receive(self._t_start + k * self.tick_s)
@@ -481,6 +502,8 @@ class LinkEmulator(Emulator):
             self._fault_before_tick(fault, k)
             if not self._running:
                 return
+        if self.realtime:
+            self._run_on()
         status = self._latched | self._overrun
         self._overrun = 0
         if k > 0:
@@ -510,7 +533,18 @@ class LinkEmulator(Emulator):
         if self.realtime:
             self._keep_time(k)
         self._advance()
+        self._rig_ticks += 1
         self._seq = k + 1
+
+    def _run_on(self) -> None:
+        """Real time: the rig does not stop while the firmware is late (an overrun, a stall).
+        Before a tick samples it, the rig runs on under the outputs still applied until its
+        time is the wall-clock time since START, to the tick, so that the device clock (the
+        rig's) keeps with the host's, as a free-running microsecond timer would."""
+        due_ticks = round((time.monotonic() - self._t_origin) / self.tick_s)
+        for _ in range(due_ticks - self._rig_ticks):
+            self._advance()
+            self._rig_ticks += 1
 
     def _keep_time(self, k: int) -> None:
         """After sample ``k`` went out: if it was more than half a tick late, restart the
@@ -646,8 +680,11 @@ class Uno32Emulator(Emulator):
 
     def _boot(self) -> None:
         self._wait(self.boot_s)
-        for line in BOOT_LINES:
+        *status, ready = BOOT_LINES
+        for line in status:
             self._print(line)
+        self._print(PACING_LINE + ("realtime" if self.realtime else "lockstep"))
+        self._print(ready)
 
     def _run_mode(self) -> None:
         mode = self._read(1).decode("ascii", errors="replace")

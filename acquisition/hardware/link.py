@@ -39,7 +39,8 @@ from elps.units import M_PER_MM, M_PER_UM
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_VERSION = (1, 0)
+PROTOCOL_VERSION = (1, 1)
+"""The host's version; it talks to any 1.x device (1.0 devices send no HELLO_ACK flags)."""
 BAUD = 921600
 MAX_PAYLOAD_BYTES = 64
 READ_CHUNK_BYTES = 4096
@@ -63,6 +64,10 @@ STATUS_NAMES = {
 }
 
 RESET_POWER_ON, RESET_WATCHDOG, RESET_BROWNOUT, RESET_OTHER = range(4)
+
+HELLO_FLAG_LOCKSTEP = 0x01
+"""HELLO_ACK flag (version 1.1): the device does not tick on a timer but as soon as the host
+has answered (an emulator in lockstep); its clock is simulated time."""
 
 
 class FrameError(ValueError):
@@ -121,6 +126,9 @@ class Message:
 
     TYPE: ClassVar[int]
     FORMAT: ClassVar[str] = "<"
+    SHORT_FORMATS: ClassVar[tuple[str, ...]] = ()
+    """Layouts of earlier minor versions: without the trailing fields added since, which
+    then take their defaults."""
 
     def to_payload(self) -> bytes:
         """Type byte and fields."""
@@ -173,10 +181,13 @@ class Command(Message):
 
 @dataclass(frozen=True)
 class HelloAck(Message):
-    """Device -> host: protocol version, tick rate and the scales of its numbers."""
+    """Device -> host: protocol version, tick rate, the scales of its numbers and (version
+    1.1) ``flags`` (``HELLO_FLAG_LOCKSTEP``). A version 1.0 HELLO_ACK has no flags byte: a
+    device answers a 1.0 host in the 1.0 layout."""
 
     TYPE = 0x81
-    FORMAT = "<BBIHHBHB8s"
+    FORMAT = "<BBIHHBHB8sB"
+    SHORT_FORMATS = ("<BBIHHBHB8s",)
     version_major: int
     version_minor: int
     tick_rate_mHz: int
@@ -186,6 +197,16 @@ class HelloAck(Message):
     dac_range_mV: int
     watchdog_ticks: int
     firmware: bytes
+    flags: int = 0
+
+    def to_payload(self) -> bytes:
+        """Type byte and fields; without ``flags`` (which must then be 0) for version 1.0."""
+        if self.version_minor > 0:
+            return super().to_payload()
+        if self.flags:
+            raise ValueError(f"HELLO_ACK 1.0 has no flags byte; got flags 0x{self.flags:02X}")
+        values = [getattr(self, f.name) for f in fields(self)][:-1]
+        return bytes([self.TYPE]) + struct.pack(self.SHORT_FORMATS[0], *values)
 
 
 @dataclass(frozen=True)
@@ -235,10 +256,12 @@ def parse_message(payload: bytes) -> Message:
     cls = MESSAGES.get(payload[0])
     if cls is None:
         raise FrameError(f"unknown message type 0x{payload[0]:02X}")
-    size = struct.calcsize(cls.FORMAT)
-    if len(payload) - 1 != size:
-        raise FrameError(f"{cls.__name__}: {len(payload) - 1} bytes of fields, expected {size}")
-    return cls(*struct.unpack(cls.FORMAT, payload[1:]))
+    layouts = (cls.FORMAT, *cls.SHORT_FORMATS)
+    for layout in layouts:
+        if len(payload) - 1 == struct.calcsize(layout):
+            return cls(*struct.unpack(layout, payload[1:]))
+    sizes = " or ".join(str(struct.calcsize(layout)) for layout in layouts)
+    raise FrameError(f"{cls.__name__}: {len(payload) - 1} bytes of fields, expected {sizes}")
 
 
 def dac_codes(drive_V: np.ndarray, range_V: float = 10.0, bits: int = 16) -> tuple[int, int]:
@@ -273,6 +296,9 @@ class LinkBackend(Backend):
     realtime_priority : run the thread that opens the backend (the control loop's) under
         SCHED_FIFO at this priority from ``open`` to ``close`` (``hardware.scheduling``);
         None keeps the normal class.
+
+    After ``open``: ``device``, the device's HELLO_ACK, and ``pacing``, ``"lockstep"`` when
+    it sets ``HELLO_FLAG_LOCKSTEP``, else ``"realtime"``.
     """
 
     name = "link"
@@ -298,6 +324,7 @@ class LinkBackend(Backend):
         self.realtime_priority = realtime_priority
         self._scheduling: tuple[int, int] | None = None
         self.device: HelloAck | None = None
+        self.pacing: str | None = None
         self.missed_deadlines = 0
         self._serial: serial.Serial | None = None
         self._reader = FrameReader()
@@ -383,6 +410,8 @@ class LinkBackend(Backend):
                 WATCHDOG_TICKS,
             )
         self.device = ack
+        # a 1.0 device has no flags: it ticks on its timer, as version 1.0 specifies
+        self.pacing = "lockstep" if ack.flags & HELLO_FLAG_LOCKSTEP else "realtime"
         firmware = ack.firmware.rstrip(b"\0").decode(errors="replace")
         self._event(
             "device",
@@ -390,7 +419,13 @@ class LinkBackend(Backend):
             version=f"{ack.version_major}.{ack.version_minor}",
             tick_rate_hz=ack.tick_rate_mHz / 1000,
             watchdog_ticks=ack.watchdog_ticks,
+            pacing=self.pacing,
         )
+        if self.pacing == "lockstep":
+            log.info(
+                "the device ticks in lockstep with the host (an emulator): its clock is "
+                "simulated time, which processing uses as the run's time base"
+            )
         self._send(Start())
         return self._read_sample(0, time.monotonic() + self.handshake_timeout_s)
 

@@ -54,6 +54,10 @@ MODES = ("c", "i", "d")
 DONE = "Done!"
 INTERLOCK_LINES = ("Motor(s) out of range!", "Pressure(s) out of range!")
 _BOARD_RESET = "board reset by reopening the port: 0 V on both drives, valve released"
+PACING_LINE = "Pacing: "
+"""Start of the status line by which ``elps-emulate uno32`` says how it ticks: ``Pacing:
+lockstep`` (as soon as the host's pair has come) or ``Pacing: realtime``. The board prints
+none: it ticks on its timer."""
 FIELDS = {"c": 11, "i": 7, "d": 7}
 """Numbers per data line: mode c ``r1 r2  y1 y2  u1 u2  x1 x2  p1 p2  switched``, modes i
 and d ``u1 u2  x1 x2  p1 p2  0``."""
@@ -62,6 +66,13 @@ and d ``u1 u2  x1 x2  p1 p2  0``."""
 def pack_pairs(pairs: np.ndarray) -> bytes:
     """(k, 2) numbers as k little-endian float32 pairs."""
     return np.ascontiguousarray(pairs, dtype="<f4").tobytes()
+
+
+def status_pacing(lines: list[str]) -> str:
+    """The board's pacing (``elps.rundir.PACINGS``) from its status lines: ``lockstep`` when
+    one says ``Pacing: lockstep`` (the emulator), else ``realtime`` (the firmware's timer)."""
+    said = [line[len(PACING_LINE) :].strip() for line in lines if line.startswith(PACING_LINE)]
+    return "lockstep" if "lockstep" in said else "realtime"
 
 
 def parse_line(line: str, mode: str) -> tuple[str, np.ndarray | None]:
@@ -115,10 +126,12 @@ class Uno32Port:
         self._buffer = bytearray()
         self._t0 = time.monotonic()
         self.t_line_s = 0.0
+        self.pacing: str | None = None
 
     def open(self) -> list[str]:
         """Open the port (resetting the board), wait ``reset_wait_s`` and return the status
-        lines the board printed meanwhile."""
+        lines the board printed meanwhile; ``pacing`` is then what they say
+        (``status_pacing``)."""
         self._t0 = time.monotonic()
         self._open_serial()
         time.sleep(self.reset_wait_s)
@@ -129,6 +142,7 @@ class Uno32Port:
             if line.strip():
                 lines.append(line.strip())
                 log.info("board: %s", line.strip())
+        self.pacing = status_pacing(lines)
         return lines
 
     def _receive(self, timeout_s: float) -> None:
@@ -267,6 +281,11 @@ class Uno32Backend(Backend):
         self._k += 1
         return reading
 
+    @property
+    def pacing(self) -> str | None:
+        """The board's pacing, once it is open (``Uno32Port.pacing``)."""
+        return self.board.pacing
+
     def step(self, drive_V: np.ndarray, valve_on: bool) -> RigReading:
         """Send the drive pair (V) and return the board's next line."""
         if valve_on:
@@ -339,6 +358,7 @@ def run_board_mpc(
     try:
         for line in board.open():
             events.write(board.host_time_s(), 0, "device", line)
+        writer.update_metadata(pacing=board.pacing)
         if capture is not None:
             capture.start()
         board.select("c", n_ticks + 1)

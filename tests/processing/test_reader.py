@@ -33,10 +33,14 @@ def copy(run_dir, tmp_path):
     return target
 
 
-def _set_status(path, status):
+def _set_metadata(path, **keys):
     meta = json.loads((path / "metadata.json").read_text())
-    meta["status"] = status
+    meta.update(keys)
     (path / "metadata.json").write_text(json.dumps(meta))
+
+
+def _set_status(path, status):
+    _set_metadata(path, status=status)
 
 
 def test_complete_run(run_dir):
@@ -79,6 +83,29 @@ def test_truncated_tables_are_cut_to_their_common_part(copy, caplog):
     assert len(run.frames) == run.n_video_frames
     assert np.all(run.frames["video_index"] < run.n_video_frames)
     assert any("not (completely) in the video" in n for n in run.notes)
+
+
+def test_a_lockstep_runs_video_is_ignored_with_a_note(copy, run_dir, caplog):
+    """A lockstep rehearsal's host clock did not follow the device, so host-stamped frames
+    cannot be placed on its ticks: video and frames are left out, with a warning; the
+    control stream is read as it is."""
+    assert read_run(run_dir).pacing is None  # a simulated run: both clocks simulated
+    _set_metadata(copy, pacing="lockstep")
+    with caplog.at_level(logging.WARNING):
+        run = read_run(copy)
+    assert run.pacing == "lockstep" and len(run.control) == 4 * 160
+    assert run.frames is None and run.frame_truth is None and run.camera_dir is None
+    assert run.n_video_frames == 0 and "frames" not in run.units
+    assert "times are the device clock's" in run.notes[0]
+    assert "lockstep run" in caplog.text and "elps-emulate --realtime" in run.notes[1]
+
+
+def test_an_unknown_pacing_is_refused(copy):
+    _set_metadata(copy, pacing="fast")
+    with pytest.raises(
+        InputError, match=r"metadata.json: pacing 'fast'; expected one of realtime, lockstep"
+    ):
+        read_run(copy)
 
 
 def test_aborted_run_is_read_as_recorded(copy):

@@ -11,7 +11,14 @@ from conftest import small_protocol
 from elps.errors import InputError
 from elps.processing.pipeline import process_run
 from elps.processing.reader import read_run
-from elps.processing.sync import dropped_frame_count, fit_clock, fit_frames, to_ticks
+from elps.processing.sync import (
+    ClockRateError,
+    device_clock,
+    dropped_frame_count,
+    fit_clock,
+    fit_frames,
+    to_ticks,
+)
 
 
 def _clock(n=20000, rate_hz=160.0, offset_s=1234.5, drift_ppm=100.0, seed=0):
@@ -108,6 +115,56 @@ def test_bad_input_is_refused():
         dropped_frame_count([0, 2, 1])
     with pytest.raises(InputError, match="one per frame"):
         to_ticks([0.0, 1.0], [1.0, 2.0, 3.0], [0.5])
+
+
+def _lockstep(n=6400, rate_hz=160.0, host_s_per_tick=0.00043, seed=5):
+    """A lockstep rehearsal: the device clock (offset 12.5 s) advances a tick per tick while
+    the host, which paces it, spends ``host_s_per_tick`` on each (40 s of ticks in 2.75 s)."""
+    rng = np.random.default_rng(seed)
+    clock = 12.5 + np.arange(n) / rate_hz
+    arrival = 0.003 + np.cumsum(rng.exponential(host_s_per_tick, n))
+    return clock, arrival
+
+
+def test_a_clock_fit_that_would_squeeze_the_run_is_refused():
+    """40 s of device clock arriving over 2.75 s of host time is no drift (a rate of 1/15):
+    the fit is refused, naming the run, rather than squeezing 40 s into 2.75 s."""
+    clock, arrival = _lockstep()
+    with pytest.raises(ClockRateError) as refused:
+        fit_clock(clock, arrival, name="device", source="runs/rehearsal")
+    message = str(refused.value)
+    assert message.startswith("runs/rehearsal: device clock: 39.99 s of it passed in 2.7")
+    assert "rate 0.06" in message and "did not run together" in message
+    assert isinstance(refused.value, InputError)  # the command line's one-line message
+    _, clock, arrival = _clock(drift_ppm=-1800.0)  # an emulator behind its timer by 0.18 %
+    assert fit_clock(clock, arrival).drift_ppm == pytest.approx(-1800.0, abs=0.1)
+    slow = 0.5 * clock  # a clock at half the rate, explicitly allowed
+    rate = fit_clock(slow, arrival, max_rate_error=None).rate
+    assert rate == pytest.approx(2.0 / (1 - 1800e-6), rel=1e-6)
+    assert fit_clock(np.arange(100), np.arange(100) / 30, clock_unit="frame").rate > 0
+
+
+def test_a_lockstep_run_is_timed_by_its_device_clock():
+    """``pacing: lockstep``: the ticks are the device clock, the first at its arrival less the
+    latency; no fit is made (rate 1, NaN residuals). Without the pacing the same times are
+    refused with what to do; an unknown pacing is an input error."""
+    clock, arrival = _lockstep()
+    fit = device_clock(clock, arrival, pacing="lockstep", latency_s=0.0005, source="run")
+    t = fit.to_host(clock)
+    assert t[0] == pytest.approx(arrival[0] - 0.0005, abs=1e-12)
+    np.testing.assert_allclose(np.diff(t), 1 / 160, atol=1e-9)
+    assert t[-1] - t[0] == pytest.approx(40.0 - 1 / 160, abs=1e-9)
+    assert fit.method == "device" and fit.rate == 1.0 and np.isnan(fit.residual_p99_s)
+    with pytest.raises(ClockRateError, match=r'"pacing": "lockstep" to runs/x/metadata.json'):
+        device_clock(clock, arrival, pacing=None, source="runs/x")
+    with pytest.raises(ClockRateError, match="elps-emulate without --realtime"):
+        device_clock(clock, arrival, pacing="realtime", source="runs/x")
+    with pytest.raises(InputError, match="pacing 'fast'; expected one of realtime, lockstep"):
+        device_clock(clock, arrival, pacing="fast")
+    t_true, clock, arrival = _clock()
+    fitted = device_clock(clock, arrival, pacing="realtime", latency_s=0.0005)
+    assert fitted.method == "lower"
+    assert np.max(np.abs(fitted.to_host(clock) - t_true)) < 2e-5
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,12 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 import yaml
+from conftest import small_protocol
 
 import elps
 from elps.acquisition.hardware.emulator import LinkEmulator, Uno32Emulator, next_tick_due_s
 from elps.acquisition.hardware.link import (
+    HELLO_FLAG_LOCKSTEP,
     STATUS_CMD_MISSED,
     STATUS_OVERRUN,
     STATUS_WATCHDOG,
@@ -27,9 +29,12 @@ from elps.acquisition.hardware.link import (
     decode_frame,
     parse_message,
 )
+from elps.acquisition.hardware.uno32 import Uno32Port, status_pacing
 from elps.acquisition.protocol import load_protocol, sample_protocol_path
 from elps.acquisition.session import SerialOptions, acquire
 from elps.cli import acquire_main
+from elps.processing.pipeline import process_run
+from elps.runs import run_metadata
 
 PRINT_QUANTUM = 0.0005  # the firmware prints %.3f
 EXACT = ("tick", "stage", "dP_ref", "Pavg_ref", "x1", "x2", "valve", "flags", "t_device_s")
@@ -46,10 +51,11 @@ beat it."""
 
 def fig4(write_protocol, stage_s: float | None) -> object:
     """The shipped fig4 protocol, stages shortened to ``stage_s``, no camera, and the rig's
-    own model for the controller on every backend (so that all runs use the same gains)."""
+    own model and the paper's law (what the board runs) on every backend (so that all runs use
+    the same gains)."""
     data = yaml.safe_load(sample_protocol_path("fig4_triad").read_text())
     data["camera"] = {"enabled": False}
-    data["controller"] = {"model": "rig"}
+    data["controller"] = {"model": "rig", "kind": "paper"}
     if stage_s is not None:
         for stage in data["stages"]:
             stage["duration_s"] = stage_s
@@ -100,6 +106,7 @@ def test_link_run_equals_the_in_process_run_with_the_links_delay(write_protocol,
         acquire(path, tmp_path / "sim", command_delay_ticks=1, progress=False).run_dir
     )
     assert link.attrs.get("backend", "link") == "link"
+    assert link.attrs["pacing"] == "lockstep" and sim.attrs["pacing"] == ""
     assert_link_equals_sim(link, sim)
     assert link.sizes["time"] == 3 * 4 * 160
 
@@ -114,6 +121,7 @@ def test_uno32_run_equals_the_in_process_run_to_the_printed_digit(write_protocol
     )
     sim = elps.open_run(acquire(path, tmp_path / "sim", progress=False).run_dir)
     assert board.sizes["time"] == sim.sizes["time"] == 3 * 4 * 160
+    assert run_metadata(board)["pacing"] == "lockstep"
     for name in ("tick", "stage", "valve"):
         np.testing.assert_array_equal(board[name].values, sim[name].values, err_msg=name)
     for name in PRINTED:
@@ -150,6 +158,78 @@ def test_host_control_through_mode_i_tracks_like_the_delayed_sim(write_protocol,
     for name in ("p1", "p2", "x1", "x2"):
         assert np.abs(board[name].values - sim[name].values).max() < 0.05, name
     assert abs(float(board.dP[-160:].mean()) - 1.0) < 0.05
+
+
+def test_a_lockstep_rehearsal_is_processed_on_the_device_clock(write_protocol, tmp_path):
+    """The README's rehearsal: ``elps-emulate link`` (lockstep, the default) and
+    ``elps-acquire --backend link``. The 12 s protocol passes in a fraction of that on the
+    host; the run records ``pacing: lockstep`` and processing times its ticks by the device
+    clock, so they span the protocol and each 6 s stage holds its 5 s window."""
+    path = write_protocol(
+        small_protocol(
+            {"name": "rest", "duration_s": 6, "dP": 0, "Pavg": 3},
+            {"name": "flow", "duration_s": 6, "dP": 1, "Pavg": 3},
+        )
+    )
+    rehearsal = run_over("link", path, tmp_path / "rehearsal")
+    assert run_metadata(rehearsal)["pacing"] == "lockstep"
+    host_s = float(rehearsal.t_host_s[-1] - rehearsal.t_host_s[0])
+    assert host_s < 6, f"lockstep took {host_s:.1f} s of host time: nothing to squeeze"
+    # elps.open_run's time axis is the device's clock too (the README's plotting snippet)
+    assert float(rehearsal.time[-1]) == pytest.approx(12 - 1 / 160, abs=2 / 160)
+    result = process_run(tmp_path / "rehearsal", write=False, progress=False)
+    t_s = result.ticks["t_s"].to_numpy()
+    assert t_s[-1] - t_s[0] == pytest.approx(12 - 1 / 160, abs=2 / 160)
+    assert result.sync["device"]["method"] == "device"
+    windows = result.windows
+    assert list(windows["stage_name"]) == ["rest", "flow"]
+    np.testing.assert_allclose(windows["t_start_s"] - t_s[0], [0, 6], atol=2 / 160)
+    np.testing.assert_allclose(windows["t_end_s"] - windows["t_start_s"], 5, atol=2 / 160)
+    assert not [n for n in result.attrs["notes"] if "no window" in n]
+
+
+def test_a_realtime_link_run_records_its_pacing_and_is_fitted(write_protocol, tmp_path):
+    """``--realtime``: the device ticks on its timer, the run says ``pacing: realtime`` and
+    processing fits the device clock onto the host's (rate 1 within the emulator's timing)."""
+    path = write_protocol(small_protocol({"name": "a", "duration_s": 1.5, "dP": 0, "Pavg": 3}))
+    emulator = LinkEmulator(load_protocol(path), realtime=True, watchdog_ticks=255)
+    emulator.start()
+    opts = SerialOptions(port=emulator.port, timeout_s=REPLY_TIMEOUT_S)
+    try:
+        run = acquire(path, tmp_path / "rt", backend="link", serial_options=opts, progress=False)
+    finally:
+        emulator.stop()
+    assert run.outcome.status == "completed"
+    assert run_metadata(elps.open_run(run.run_dir))["pacing"] == "realtime"
+    device = process_run(run.run_dir, write=False, progress=False).sync["device"]
+    assert device["method"] == "lower" and abs(device["rate"] - 1) < 0.01
+
+
+@pytest.mark.parametrize("realtime", [False, True])
+def test_hello_ack_says_whether_the_emulator_ticks_in_lockstep(realtime):
+    """A 1.1 host learns the pacing from HELLO_ACK's flags; a 1.0 host gets the 1.0 layout."""
+    emulator = LinkEmulator(_idle_protocol(), realtime=realtime, watchdog_ticks=255)
+    with link_session(emulator) as (port, receive, ack):
+        assert (ack.version_major, ack.version_minor) == (1, 1)
+        assert ack.flags == (0 if realtime else HELLO_FLAG_LOCKSTEP)
+        port.write(Hello(1, 0).frame())
+        old = receive(HelloAck)
+        assert (old.version_minor, old.flags, len(old.to_payload())) == (0, 0, 23)
+
+
+@pytest.mark.parametrize("realtime", [False, True])
+def test_the_uno32_emulator_says_its_pacing_in_a_status_line(realtime):
+    emulator = Uno32Emulator(_idle_protocol(), realtime=realtime)
+    emulator.start()
+    board = Uno32Port(emulator.port, reset_wait_s=0.3)
+    try:
+        lines = board.open()
+    finally:
+        board.close()
+        emulator.stop()
+    expected = "realtime" if realtime else "lockstep"
+    assert f"Pacing: {expected}" in lines and board.pacing == expected
+    assert status_pacing(["Ready: send d, i or c"]) == "realtime"  # the real board's timer
 
 
 @contextmanager
@@ -249,7 +329,8 @@ def test_tick_timing_rule():
 
 def test_a_late_realtime_tick_is_flagged_and_not_followed_by_a_burst():
     """The emulator stalls 30 ms after sample 20 (its process is descheduled): sample 21 goes
-    out late, so the timer restarts from it and sample 22 says OVERRUN. The host answers every
+    out late, so the timer restarts from it and sample 22 says OVERRUN. The rig did not wait:
+    sample 21's device clock is 30 ms on, as a real device's would be. The host answers every
     sample at once; a long watchdog keeps a busy machine's own misses from ending the test
     (whose other overruns, if any, are not checked)."""
     emulator = LinkEmulator(_idle_protocol(), realtime=True, watchdog_ticks=255)
@@ -261,14 +342,16 @@ def test_a_late_realtime_tick_is_flagged_and_not_followed_by_a_burst():
         return step(drive, valve)
 
     emulator.sim.step = slow_step
-    status = []
+    status, t_us = [], []
     with link_session(emulator) as (port, receive, _):
         for k in range(30):
             sample = receive(Sample)
             assert sample.seq == k
             status.append(sample.status)
+            t_us.append(sample.t_us)
             port.write(Command(k, 0, 0, 0).frame())
     assert status[22] & STATUS_OVERRUN
+    assert (t_us[21] - t_us[20]) * 1e-6 >= 0.03 - 1 / 160  # the rig ran on, to the tick
     late = [e["message"] for e in emulator.log if e["kind"] == "overrun" and e["tick"] == 21]
     assert len(late) == 1 and float(late[0].split()[4]) >= 30 - 1000 / 160, late  # ms
 

@@ -10,6 +10,7 @@ from elps.acquisition.control.delay import DelayCompensatedMPC
 from elps.acquisition.control.model import load_model, reference_model_path
 from elps.acquisition.control.mpc import MPCController, design_authors
 from elps.acquisition.hardware.link import (
+    HELLO_FLAG_LOCKSTEP,
     Command,
     FrameError,
     FrameReader,
@@ -71,6 +72,23 @@ def test_message_layouts_are_little_endian_as_specified():
     assert parse_message(command.to_payload()) == command
     ack = HelloAck(1, 0, 160000, 500, 1000, 16, 10000, 2, b"elps-emu")
     assert parse_message(decode_frame(ack.frame()[:-1])) == ack
+
+
+def test_hello_ack_1_1_carries_flags_and_1_0_has_none():
+    """Version 1.1 appends u8 flags (LOCKSTEP = 0x01); a 1.0 HELLO_ACK (23 bytes) still
+    parses, with flags 0 (a device on its timer), and cannot carry flags."""
+    fields = (160000, 500, 1000, 16, 10000, 2, b"elps-emu")
+    ack_1_1 = HelloAck(1, 1, *fields, HELLO_FLAG_LOCKSTEP)
+    payload = ack_1_1.to_payload()
+    assert len(payload) == 24 and payload[-1] == 0x01
+    assert parse_message(payload) == ack_1_1
+    ack_1_0 = HelloAck(1, 0, *fields)
+    assert ack_1_0.to_payload() == payload[:-1].replace(b"\x81\x01\x01", b"\x81\x01\x00", 1)
+    assert parse_message(ack_1_0.to_payload()).flags == 0
+    with pytest.raises(ValueError, match="1.0 has no flags"):
+        HelloAck(1, 0, *fields, HELLO_FLAG_LOCKSTEP).to_payload()
+    with pytest.raises(FrameError, match="HelloAck: 21 bytes of fields, expected 23 or 22"):
+        parse_message(payload[:-2])
 
 
 def test_unknown_types_and_wrong_sizes_are_frame_errors():
