@@ -24,14 +24,17 @@ Method (docs/metrics.md describes it in full, with its measured accuracy):
    too when the contraction interrupts a relaxation). EDD is the mean of the smoothed trace
    over the ``smoothing_s`` before the onset when the vessel rested there (a diastolic
    plateau), else the fitted value at the onset.
-6. Baseline and end of relaxation: a running upper envelope (running maximum over
-   ``baseline_window_s``, then a running mean over the same window) follows slow dilation.
-   ``t_end`` is when the diameter has recovered to within ``relaxed_fraction`` of the depth
-   (baseline - ESD) of the baseline, before the next onset: the contraction is then
-   ``complete``. Otherwise the relaxation was cut short: by the next contraction (``t_end``
-   is its onset), a gap or the trace end (``t_end`` NaN). A contraction whose onset the
-   trace did not show (before its start or a gap) has NaN onset, EDD and what depends on
-   them, and is incomplete.
+6. End of relaxation and completeness, against the contraction's own following plateau:
+   the first stretch of ``plateau_s`` after the half-recovery point, before the next onset,
+   over which the smoothed trace changes by at most ``relaxed_fraction`` of the depth (or
+   by 4 noise sigmas of the smoothed difference, if more): a diastolic rest at whatever
+   level the baseline has drifted or stepped to. Its level (a line through the plateau
+   when it is long enough to show the drift) is the reference: ``t_end`` is when the
+   diameter is back within ``relaxed_fraction`` of (level - ESD) below it, and the
+   contraction is ``complete``. Without such a rest the relaxation was cut short: by the
+   next contraction (``t_end`` is its onset), a gap or the trace end (``t_end`` NaN). A
+   contraction whose onset the trace did not show (before its start or a gap) has NaN
+   onset, EDD and what depends on them, and is incomplete.
 """
 
 from __future__ import annotations
@@ -42,7 +45,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
-from scipy.ndimage import maximum_filter1d, uniform_filter1d
 from scipy.signal import find_peaks, savgol_coeffs, savgol_filter
 
 from elps.errors import InputError
@@ -61,6 +63,7 @@ COLUMNS: dict[str, str] = {
     "contraction_time": "s",
     "relaxation_time": "s",
     "half_relaxation_time": "s",
+    "t_rest": "s",
     "complete": "bool",
 }
 """Columns of ``find_contractions``'s table and their units."""
@@ -239,6 +242,49 @@ def _kink_fit(y: np.ndarray, a: int, b: int, guess: int, kind: str) -> tuple[flo
     return float(fine[k]), float(c0[k])
 
 
+def _relaxed_end(
+    s: np.ndarray,
+    i: int,
+    stop: int,
+    esd: float,
+    depth: float,
+    plateau: int,
+    flat_um: float,
+    relaxed_fraction: float,
+) -> tuple[float, float]:
+    """(fractional index where the relaxation from the minimum ``i`` (value ``esd``) is over,
+    judged against its own following plateau; index where that plateau starts), both NaN
+    when no plateau precedes ``stop``.
+
+    The plateau is the first stretch of ``plateau`` samples after the half-depth point of the
+    recovery, ending at or before ``stop`` (the next onset or the segment end), over which
+    the smoothed trace ``s`` changes by at most ``max(flat_um, relaxed_fraction x depth)``:
+    a diastolic rest, whatever level the baseline has drifted or stepped to. Its level is
+    taken from half a plateau on (the relaxation's tail is at the plateau's start): a line
+    fitted to ``s`` up to 4 plateaus from its start, extended back to the relaxation, when
+    at least 2 plateaus of rest show the drift; else the mean over one plateau. The
+    relaxation is over at the first sample back within ``relaxed_fraction`` of
+    (level - ESD) below that level.
+    """
+    h = _first_at_or_above(s, i, stop, esd + depth / 2)
+    if stop - h < plateau:
+        return math.nan, math.nan
+    rise = np.abs(s[h + plateau : stop + 1] - s[h : stop + 1 - plateau])
+    flat = np.flatnonzero(rise <= max(flat_um, relaxed_fraction * depth))
+    if flat.size == 0:
+        return math.nan, math.nan
+    w0 = h + int(flat[0])
+    a, b = w0 + plateau // 2, min(w0 + 4 * plateau, stop)
+    x = np.arange(i, stop + 1)
+    if b - a >= 2 * plateau:  # long enough to measure the drift: a line, extended back
+        slope, intercept = np.polyfit(np.arange(a, b + 1), s[a : b + 1], 1)
+        level = slope * x + intercept
+    else:
+        level = np.full(x.size, s[a : min(w0 + 3 * plateau // 2, stop) + 1].mean())
+    recovered = (s[i : stop + 1] - esd) / np.maximum(level - esd, 1e-9)
+    return i + _crossing(recovered, 0, stop - i, 1 - relaxed_fraction), float(w0)
+
+
 def _segment_contractions(
     v: np.ndarray,
     s: np.ndarray,
@@ -246,7 +292,8 @@ def _segment_contractions(
     dt: float,
     threshold_um: float,
     window: int,
-    baseline_window: int,
+    plateau: int,
+    flat_um: float,
     relaxed_fraction: float,
     length_mm: float | None,
 ) -> list[dict]:
@@ -254,9 +301,6 @@ def _segment_contractions(
     minima = [int(m) for m in find_peaks(-s, prominence=threshold_um)[0]]
     ds = np.diff(s)
     last = s.size - 1
-    baseline = uniform_filter1d(
-        maximum_filter1d(s, baseline_window, mode="nearest"), baseline_window, mode="nearest"
-    )
     systoles = []
     for k, i in enumerate(minima):
         lo = minima[k - 1] if k > 0 else 0
@@ -292,12 +336,12 @@ def _segment_contractions(
             j_fit = min(max(round(i_start), lo), i)
             if kind == "smooth" and j_fit - window >= previous_end:  # a diastolic plateau
                 edd = float(s[j_fit - window : j_fit + 1].mean())
-        # end of relaxation: recovered to within relaxed_fraction of the depth below baseline,
-        # before the next onset (else interrupted: it ends where the next one starts)
+        # end of relaxation: against the contraction's own following plateau, before the
+        # next onset (else interrupted: it ends where the next one starts)
         stop = systoles[k + 1][5] if k + 1 < len(systoles) else None
         stop = stop if stop is not None else last
-        recovered = (s[i : stop + 1] - esd) / np.maximum(baseline[i : stop + 1] - esd, threshold_um)
-        i_end = i + _crossing(recovered, 0, stop - i, 1 - relaxed_fraction)
+        fall = s[j_start] - esd if j_start is not None else depth  # of this contraction
+        i_end, i_rest = _relaxed_end(s, i, stop, esd, fall, plateau, flat_um, relaxed_fraction)
         relaxed = math.isfinite(i_end)
         if not relaxed and k + 1 < len(systoles):
             interrupted.append(k)
@@ -325,6 +369,7 @@ def _segment_contractions(
                 "contraction_time": dt * (i_min - i_start),
                 "relaxation_time": dt * (i_end - i_min),
                 "half_relaxation_time": dt * (i_half - i_min),
+                "t_rest": t0 + dt * i_rest,
                 "complete": bool(relaxed and j_start is not None),
             }
         )
@@ -354,7 +399,7 @@ def find_contractions(
     smoothing_s: float = 0.5,
     min_amplitude_um: float | None = None,
     noise_factor: float = 5.0,
-    baseline_window_s: float = 30.0,
+    plateau_s: float = 1.0,
     relaxed_fraction: float = 0.1,
     max_gap_s: float = 0.5,
 ) -> pd.DataFrame:
@@ -369,10 +414,11 @@ def find_contractions(
     min_amplitude_um : smallest contraction (prominence of a diameter minimum), um; by
         default ``noise_factor`` times the estimated noise sigma, and at least 0.5 % of the
         median diameter.
-    baseline_window_s : window of the running upper envelope (the diastolic baseline), s;
-        longer than a contraction, shorter than the drift.
-    relaxed_fraction : relaxation ends (and the contraction is complete) when the diameter
-        is back within this fraction of the depth (baseline - ESD) of the baseline.
+    plateau_s : shortest diastolic rest, s: a contraction is complete when, before the next
+        onset, the trace stays this long within ``relaxed_fraction`` of the depth (or 4
+        noise sigmas of the smoothed difference, if more) of one level, its plateau.
+    relaxed_fraction : relaxation ends when the diameter is back within this fraction of
+        the depth (plateau - ESD) below the plateau.
     max_gap_s : untracked gaps longer than this split the trace, s.
 
     Returns
@@ -383,7 +429,8 @@ def find_contractions(
     amplitude = EDD - ESD (um); EF = (EDD^2 - ESD^2) / EDD^2; stroke_volume =
     pi/4 (EDD^2 - ESD^2) L (nL); contraction_time = t_min - t_start;
     relaxation_time = t_end - t_min; half_relaxation_time (t_min to recovery of half the
-    amplitude); complete (bool).
+    amplitude); t_rest (start of the diastolic plateau that follows, NaN without one);
+    complete (bool: a plateau before the next onset, and the onset seen).
     Quantities that depend on an extremum the trace did not show (onset before the trace
     start or a gap, relaxation past its end) are NaN. ``.attrs`` also hold
     ``noise_sigma_um`` and ``threshold_um``.
@@ -391,7 +438,7 @@ def find_contractions(
     d, t = _as_trace(diameter_um, time_s)
     smoothing_s = _positive("smoothing_s", smoothing_s)
     noise_factor = _positive("noise_factor", noise_factor)
-    baseline_window_s = _positive("baseline_window_s", baseline_window_s)
+    plateau_s = _positive("plateau_s", plateau_s)
     max_gap_s = _positive("max_gap_s", max_gap_s)
     if length_mm is not None:
         length_mm = _positive("length_mm", length_mm)
@@ -416,16 +463,20 @@ def find_contractions(
         if min_amplitude_um is not None
         else max(noise_factor * sigma, _MIN_PROMINENCE_FRACTION * float(np.nanmedian(d)))
     )
-    baseline_window = max(1, round(baseline_window_s / dt))
+    plateau = max(window, round(plateau_s / dt))
+    # the smoothed trace's difference over a plateau carries 2 h0 of the noise variance
+    flat_um = 4 * sigma * math.sqrt(2 * savgol_coeffs(window, polyorder)[window // 2])
     rows = [
         row
         for t0, v, s in smoothed
         for row in _segment_contractions(
-            v, s, t0, dt, threshold, window, baseline_window, relaxed_fraction, length_mm
+            v, s, t0, dt, threshold, window, plateau, flat_um, relaxed_fraction, length_mm
         )
     ]
-    table = pd.DataFrame(rows, columns=list(COLUMNS))
-    table["complete"] = table["complete"].astype(bool)
+    # Typed columns even without a row: a run with no contraction is a table, not an error.
+    table = pd.DataFrame(rows, columns=list(COLUMNS)).astype(
+        {c: bool if u == "bool" else float for c, u in COLUMNS.items()}
+    )
     table.attrs.update(units=dict(COLUMNS), noise_sigma_um=sigma, threshold_um=threshold)
     log.debug(
         "%d contractions (noise sigma %.2f um, threshold %.2f um)", len(table), sigma, threshold

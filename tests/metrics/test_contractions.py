@@ -3,7 +3,10 @@ hand-built traces whose every metric is known in closed form."""
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -20,6 +23,19 @@ from elps.metrics.contractions import (
     summarize_stages,
 )
 from elps.units import PA_PER_CMH2O
+
+
+def _benchmark_module(name: str):
+    """benchmarks/NAME.py (baselines.py: the drifting-baseline trace family)."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+baselines = _benchmark_module("baselines")
 
 MU = 0.69e-3
 PATH_R = 9.75e10  # pipettes + vessel, Pa s / m^3 (as tests/acquisition/test_vessel.py)
@@ -43,7 +59,8 @@ def simulate(seed: int, duration_s: float, dP_of_t=lambda t: 0.0, **overrides):
 
 def truth_contractions(t, d, count, drift_um_per_s=0.0):
     """One row per trigger: onset, EDD (diameter at the trigger), ESD (the minimum before the
-    next trigger) with the drift added, and the fraction recovered before the next trigger."""
+    next trigger) with the drift added, the fraction recovered before the next trigger and
+    how long the vessel rested (within 1 % of the depth of its resting diameter) before it."""
     trig = np.flatnonzero(np.diff(count) > 0) + 1
     rows = []
     for k, a in enumerate(trig):
@@ -54,6 +71,8 @@ def truth_contractions(t, d, count, drift_um_per_s=0.0):
         edd, esd = d[a], d[j]
         rest = d[a - 1] if k == 0 else d[trig[0] - 1]  # resting diameter before any contraction
         recovered = (d[b] - esd) / (rest - esd) if b < d.size else math.nan
+        rested = np.flatnonzero((d[j:b] - esd) / (rest - esd) >= 0.99)
+        rest_s = (b - j - rested[0]) * TICK if rested.size and b < d.size else math.nan
         rows.append(
             {
                 "t_start": t[a],
@@ -61,6 +80,7 @@ def truth_contractions(t, d, count, drift_um_per_s=0.0):
                 "EDD": edd + drift_um_per_s * t[a],
                 "ESD": esd + drift_um_per_s * t[j],
                 "recovered": recovered,
+                "rest_s": rest_s,
             }
         )
     return pd.DataFrame(rows)
@@ -160,11 +180,14 @@ def test_double_contractions_are_separate_and_the_first_is_incomplete():
     idx = match(found, truth)
     assert (idx >= 0).all()
     got = found.iloc[idx].reset_index(drop=True)
-    interrupted = truth["recovered"] < 0.7  # the envelope of fast pumping sits below rest
-    relaxed = truth["recovered"] > 0.97
+    interrupted = truth["recovered"] < 0.7
     assert interrupted.sum() >= 20
     assert not got["complete"][interrupted].any()
-    assert got["complete"][relaxed].all()
+    # complete means a diastolic rest before the next onset: one that came as the relaxation
+    # ended (up to 98 % recovered, no plateau) is not
+    no_rest = ~(truth["rest_s"] > 0.5)
+    assert no_rest.sum() >= 40
+    assert not got["complete"][no_rest].any()
     # an interrupted relaxation ends where the next contraction starts
     inner = np.flatnonzero(interrupted.to_numpy()[:-1])
     np.testing.assert_allclose(
@@ -211,6 +234,60 @@ def test_hand_built_trace_gives_closed_form_metrics():
     x90 = 2 * tr / np.pi * np.arccos(np.sqrt(0.1))
     np.testing.assert_allclose(found["relaxation_time"], x90, atol=0.02)
     np.testing.assert_allclose(found["t_end"], found["t_min"] + found["relaxation_time"])
+
+
+def test_contractions_on_a_falling_diastolic_level_are_complete():
+    """Four contractions, each relaxing to a plateau, the diastolic level falling from 200 to
+    175 um across them (the in-vivo case a 30-s running envelope called half incomplete)."""
+    ts = np.arange(0.0, 50.0, 1 / FPS)
+    level = 200.0 - 25.0 * ts / ts[-1]
+    d = level.copy()
+    for t0 in (5.0, 16.0, 27.0, 38.0):
+        d = d - level * (1 - shape(ts, t0, 1.0, 0.2, 0.8, 2.0))
+    noisy = d + 1.5 * np.random.default_rng(0).standard_normal(ts.size)
+    found = find_contractions(noisy, ts)
+    assert len(found) == 4 and found["complete"].all()
+    x90 = 2 * 2.0 / np.pi * np.arccos(np.sqrt(0.1))  # 90 % of the cos^2 recovery
+    np.testing.assert_allclose(found["relaxation_time"], x90, atol=0.1)
+    # the same contractions on a trace that rises by 15 % and steps down 10 um in a rest
+    step = 10.0 * (ts > 33.0)
+    rising = (d / level) * (180 + 27 * ts / ts[-1]) - step
+    found = find_contractions(rising + 1.5 * np.random.default_rng(1).standard_normal(ts.size), ts)
+    assert len(found) == 4 and found["complete"].all()
+
+
+@pytest.mark.parametrize("kind", baselines.KINDS)
+def test_drifting_and_stepping_baselines_every_contraction_complete(kind):
+    """The independent family (benchmarks/baselines.py): baselines drifting 10-20 %, steps,
+    noise 1-3 um, every contraction relaxing to a plateau: all found, none false, all
+    complete, relaxation times near the shape's own 90 % recovery."""
+    errors = []
+    for seed in range(8):
+        t, noisy, _, truth = baselines.drifting_trace(seed, kind)
+        found = find_contractions(noisy, t)
+        assert len(found) == len(truth), seed
+        idx = match(found, truth)
+        assert (idx >= 0).all() and np.unique(idx).size == idx.size, seed
+        got = found.iloc[idx]
+        assert got["complete"].all(), seed
+        errors.extend(got["relaxation_time"].to_numpy() - truth["relaxation_time"].to_numpy())
+    errors = np.asarray(errors)
+    assert np.abs(errors).max() < 0.6
+    assert abs(errors.mean()) < 0.08 and errors.std() < 0.12
+
+
+def test_a_relaxation_cut_short_before_a_plateau_is_incomplete_on_any_baseline():
+    """No diastolic rest before the next onset: incomplete, whether the level falls or not."""
+    ts = np.arange(0.0, 40.0, 1 / FPS)
+    onsets = (5.0, 7.6, 20.0, 30.0)  # the second starts as the first has recovered ~ 60 %
+    for slope in (0.0, -0.8, 0.8):  # um/s
+        level = 400.0 + slope * ts
+        d = level.copy()
+        for t0 in onsets:
+            d = d - level * (1 - shape(ts, t0, 1.0, 0.2, 0.8, 2.0))
+        found = find_contractions(d + np.random.default_rng(2).standard_normal(ts.size), ts)
+        assert found["complete"].tolist() == [False, True, True, True], slope
+        assert found["t_end"].iloc[0] == pytest.approx(found["t_start"].iloc[1])
 
 
 def test_contractions_cut_by_the_trace_ends_or_a_gap_are_incomplete():
@@ -412,3 +489,15 @@ def test_full_simulated_validation_run(tmp_path, write_protocol):
         true_n = np.sum((onsets >= in_stage[0]) & (onsets <= in_stage[-1]))
         assert out.loc[name, "n_contractions"] == true_n, name
     assert out.loc["flow", "frequency"] < out.loc["no_flow", "frequency"]
+
+
+def test_a_trace_without_contractions_gives_a_typed_empty_table_and_a_stage_summary():
+    """A run stopped in its first seconds (no contraction yet) is summarised, not an error."""
+    t = np.arange(0.0, 3.0, 1 / 30)
+    d = np.full_like(t, 200.0)
+    table = find_contractions(d, t)
+    assert table.empty
+    assert table["t_start"].dtype == float and table["complete"].dtype == bool
+    summary = summarize_stages(d, t, np.zeros_like(t), ["rest"])
+    assert summary.loc["rest", "n_contractions"] == 0
+    assert summary.loc["rest", "EDD"] != summary.loc["rest", "EDD"]  # NaN: no diastole seen
