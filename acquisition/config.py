@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 
+from elps.acquisition.control.offset_free import DEFAULT_DISTURBANCE_QN
+
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -105,14 +107,30 @@ class CameraConfig(_Section):
 
 
 class ControllerConfig(_Section):
-    """The paper's MPC and observer (Eqs. 2-8)."""
+    """The control law (``kind``), its plant model, horizon, weights and observer.
+
+    ``kind``: 'paper' (the paper's MPC and observer, Eqs. 2-8), 'offset_free' (the same cost on
+    a disturbance-augmented model, ``control.offset_free``), 'constrained' (offset-free with
+    the limits below, a QP solved each tick, ``control.constrained``) or 'auto': offset_free
+    where the host runs the loop, paper on the uno32 board (mode c), which runs only the
+    paper's law.
+    """
+
+    kind: Literal["auto", "paper", "offset_free", "constrained"] = "auto"
+    disturbance: Literal["input", "output"] = Field(
+        "input", description="offset_free: constant offset on each drive (V) or each output"
+    )
+    disturbance_Qn: PositiveFloat = Field(
+        DEFAULT_DISTURBANCE_QN,
+        description="offset_free: random-walk covariance of the disturbance per tick (V^2 for "
+        "an input disturbance, cmH2O^2 for an output one)",
+    )
 
     model: str = Field(
         "auto",
         description=(
             "'reference' (the authors' identified model), 'rig' (the simulated rig's own "
-            "small-signal model), a model JSON path, or 'auto': 'rig' on the sim backend, "
-            "'reference' on hardware"
+            "small-signal model), a model JSON path, or 'auto': 'reference' on every backend"
         ),
     )
     gains: str | None = Field(None, description="gains.json from elps-design, optional")
@@ -123,6 +141,20 @@ class ControllerConfig(_Section):
     kalman_Rn: tuple[float, float] | Literal["authors"] = "authors"
     moving_average_samples: PositiveInt = 7
     u_limit_V: PositiveFloat = 10.0
+    du_limit_V: PositiveFloat | None = Field(
+        None, description="constrained: largest change of a drive voltage per tick, V"
+    )
+    stage_limit_mm: PositiveFloat | None = Field(
+        29.0, description="constrained: keep both stages within this of centre, mm"
+    )
+    pressure_soft_limit_cmH2O: PositiveFloat | None = Field(
+        55.0, description="constrained: soft bound on the predicted |P1|, |P2|, cmH2O"
+    )
+    qp_time_budget_s: PositiveFloat | Literal["auto"] | None = Field(
+        "auto",
+        description="constrained: longest QP solve before the run stops in its safe state; "
+        "'auto': half the loop period on hardware, none on the sim backend",
+    )
 
 
 class SafetyConfig(_Section):

@@ -27,7 +27,7 @@ from elps.acquisition.hardware.capture import (
 )
 from elps.acquisition.protocol import References
 from elps.acquisition.valve import ValveLogic
-from elps.errors import RigFault
+from elps.errors import InputError, RigFault
 from elps.rundir import Column, RunWriter, TableWriter
 from elps.video import VideoWriter
 
@@ -60,6 +60,10 @@ CONTROL_COLUMNS = (
 )
 
 
+INTERRUPTED = "interrupted (SIGINT/SIGTERM)"
+"""The ``RunOutcome.reason`` of a run stopped by Ctrl-C or SIGTERM."""
+
+
 @dataclass(frozen=True)
 class RunOutcome:
     """How a run ended."""
@@ -70,6 +74,15 @@ class RunOutcome:
     frames: int
     dropped_frames: int
     wall_s: float
+
+    def require_completed(self, what: str, advice: str) -> None:
+        """For a run that had to complete (a preview, an excitation record): KeyboardInterrupt
+        if it was interrupted, InputError '<what> was <status> (<reason>); <advice>' if it
+        stopped otherwise."""
+        if self.reason == INTERRUPTED:
+            raise KeyboardInterrupt
+        if self.status != "completed":
+            raise InputError(f"{what} was {self.status} ({self.reason}); {advice}")
 
 
 class Interlock(Exception):
@@ -164,8 +177,12 @@ def run_protocol(
         bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]",
     )
     stage = -1
+    # the constrained MPC keeps the stages in their stroke: it needs positions and valve
+    observe_stages = getattr(controller, "observe_stages", None)
     try:
         reading = backend.open()
+        if backend.pacing is not None:  # known from the device's handshake
+            writer.update_metadata(pacing=backend.pacing)
         for t_event, kind, message, fields in backend.take_events():
             writer.events.write(t_event, 0, kind, message, **fields)
         if capture is not None:
@@ -204,6 +221,8 @@ def run_protocol(
                 )
             y_hat = controller.y_hat
             if trip is None:
+                if observe_stages is not None:
+                    observe_stages(reading.x1_mm, reading.x2_mm, valve.on)
                 u = controller.step(y, ref_pad[k + first_ref : k + first_ref + Hp])
             else:
                 u = np.zeros(2)
@@ -272,7 +291,7 @@ def run_protocol(
         log.error("run aborted at tick %d: %s", k, exc)
     except KeyboardInterrupt:
         backend.safe_state()
-        status, reason = "aborted", "interrupted (SIGINT/SIGTERM)"
+        status, reason = "aborted", INTERRUPTED
         writer.events.write(backend.host_time_s(), k, "fault", reason)
     except Exception as exc:
         backend.safe_state()

@@ -1,52 +1,63 @@
-"""Per-tick cost of MPCController.step (MPC, Eq. 7, plus observer, Eq. 8).
+"""Per-tick cost of the control laws' ``step`` (law plus observer update).
 
-The reference model resampled to the paper's 160 Hz loop, the authors' design with Hp = 5,
-closed on the model itself and tracking dP = sin(2 pi 0.2 t), Pavg = 3 cmH2O. Only the step
-call is timed. Run: python benchmarks/bench_controller.py [n_calls]
+The reference model resampled to the paper's 160 Hz loop, the authors' design with Hp = 5
+(and the offset-free law built from it, ``control.kinds.build_controller``), closed on the
+model itself and tracking dP = sin(2 pi 0.2 t), Pavg = 3 cmH2O. Only the step call is timed.
+
+    python benchmarks/bench_controller.py [n_calls] [--kinds paper offset_free]
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 import time
 
 import numpy as np
 
+from elps.acquisition.config import ControllerConfig
+from elps.acquisition.control.design import design
+from elps.acquisition.control.kinds import KINDS, build_controller
 from elps.acquisition.control.model import load_model, reference_model_path
-from elps.acquisition.control.mpc import MPCController, design_authors
 
-LOOP_TS_S = 1 / 160
+LOOP_RATE_HZ = 160.0
 HP = 5
 
 
-def main(n_calls: int = 50_000) -> None:
-    model = load_model(reference_model_path()).resample(LOOP_TS_S)
-    gains, L = design_authors(model, Hp=HP)
-    ctrl = MPCController(gains, L)
-    t = np.arange(n_calls + HP + 1) * LOOP_TS_S
+def time_steps(kind: str, n_calls: int) -> np.ndarray:
+    """Wall time of each of ``n_calls`` step calls of ``kind`` (us)."""
+    model = load_model(reference_model_path())
+    paper = design(model, rate_hz=LOOP_RATE_HZ, Hp=HP)
+    plant = paper.model
+    ctrl = build_controller(kind, paper, ControllerConfig(kind=kind))
+    t = np.arange(n_calls + HP + 1) / LOOP_RATE_HZ
     refs = np.column_stack([np.sin(2 * np.pi * 0.2 * t), np.full_like(t, 3.0)])
-    x = np.zeros(model.n)
+    x = np.zeros(plant.n)
+    ctrl.initialize(plant.C @ x)
     elapsed_ns = np.empty(n_calls)
     clock = time.perf_counter_ns
     for k in range(n_calls):
-        y = model.C @ x
+        y = plant.C @ x
         Yd = refs[k + 1 : k + 1 + HP]
         start = clock()
         u = ctrl.step(y, Yd)
         elapsed_ns[k] = clock() - start
-        x = model.G @ x + model.H @ u
-    us = elapsed_ns / 1e3
-    print(f"MPCController.step, Hp={HP}, n={model.n}, Ts={LOOP_TS_S * 1e3:.3f} ms, {n_calls} calls")
-    print(f"{'statistic':<10} {'us':>8}")
-    for name, value in (
-        ("min", us.min()),
-        ("median", np.median(us)),
-        ("mean", us.mean()),
-        ("p99", np.percentile(us, 99)),
-        ("max", us.max()),
-    ):
-        print(f"{name:<10} {value:8.2f}")
+        x = plant.G @ x + plant.H @ u
+    return elapsed_ns / 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("n_calls", nargs="?", type=int, default=50_000)
+    parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
+    args = parser.parse_args()
+    print(f"step(), Hp={HP}, {LOOP_RATE_HZ:g} Hz, authors' model, {args.n_calls} calls (us)")
+    print("| kind | min | median | mean | p99 | max |")
+    print("|---|---|---|---|---|---|")
+    for kind in args.kinds:
+        us = time_steps(kind, args.n_calls)
+        stats = (us.min(), np.median(us), us.mean(), np.percentile(us, 99), us.max())
+        print(f"| {kind} | " + " | ".join(f"{v:.2f}" for v in stats) + " |", flush=True)
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 50_000)
+    main()

@@ -4,8 +4,10 @@ For each protocol, the true pressures (simulator ground truth) against the refer
 the whole run after the first second, and outside valve-switch transients (from each valve
 toggle for ``TRANSIENT_S``). Also the transients' peak error and how long the dP error stays
 more than 0.1 cmH2O away from its level of the 2 s before the toggle. Both controller models
-are reported: the simulated rig's own small-signal model ('rig', the default on the sim
-backend) and the authors' identified model ('reference').
+are reported, under the protocol's default control law (``controller.kind: auto``, the
+offset-free law on the sim): the simulated rig's own small-signal model ('rig') and the
+authors' identified model ('reference', the default on every backend). bench_mismatch.py
+compares the laws.
 
     python benchmarks/bench_tracking.py [--protocols fig4_triad fig5_invivo ...]
 """

@@ -12,10 +12,12 @@ not tuned on. A scene is a horizontal (or, transposed, vertical) vessel seen in 
   coarse texture; the diameters follow phasic contractions over the frames;
 - distractors, each a kind of its own (:data:`KINDS`): a straight line (suture, hair, pin)
   at 0-40 degrees to the axis whose nearest point lies 3-150 px outside a wall, 2-12 px thick,
-  darker or lighter than the wall; 1-6 air bubbles (dark rings with a bright centre) on or
-  near the outer walls; a dark cannula with its tie at one end; halo rings; uneven
-  illumination; thin low-contrast walls; fast contractions; defocus; noise; 12- and 16-bit
-  frames; and all of them together;
+  darker or lighter than the wall; a line along the whole view nearly parallel to a wall
+  (0-5 degrees), 5-150 px outside it and darker than it, static while the wall contracts
+  away from it (the suture of a real recording); 1-6 air bubbles (dark rings with a bright
+  centre) on or near the outer walls; a dark cannula with its tie at one end; halo rings;
+  uneven illumination; thin low-contrast walls; fast contractions; defocus; noise; 12- and
+  16-bit frames; and all of them together (but thin walls);
 - optics: area-sampled pixels (pixel ``i`` spans ``[i, i + 1)``), a Gaussian point spread
   function, Gaussian noise, rounding to the frame's bit depth.
 
@@ -37,6 +39,7 @@ import numpy as np
 
 KINDS = (
     "line",
+    "parallel_line",
     "bubbles",
     "cannula",
     "halos",
@@ -166,6 +169,28 @@ def render(kind: str, seed: int, n_frames: int = 24, vertical: bool = False) -> 
     cross = np.cos(tilt)
     edge_lo0 = centre_y - outer.max() / 2 / cross + np.tan(tilt) * (x[0] - w / 2)
     edge_hi0 = centre_y + outer.max() / 2 / cross + np.tan(tilt) * (x[0] - w / 2)
+    if kind == "parallel_line" or every:
+        # A suture or hair along the whole view, nearly parallel to the wall and darker than
+        # it, on the side of one wall: it is static while the wall moves away from it as the
+        # vessel contracts. ``gap`` is its clearance from the diastolic wall where it is
+        # nearest (it runs away from the wall at 0-5 degrees).
+        upper = rng.random() < 0.5
+        angle = np.radians(rng.uniform(0.0, 5.0))
+        thick = rng.uniform(2.0, 12.0)
+        sign = -1.0 if upper else 1.0  # away from the vessel
+        wall_y = edge_lo0 if upper else edge_hi0
+        # The line is nearest to the wall at one end of the view, the left (+1) or the right
+        # (-1), and runs away from it towards the other; that end is inside the frame.
+        end = rng.choice([1.0, -1.0])
+        room = (wall_y if upper else h - wall_y)[0 if end > 0 else w - 1] - thick - 10.0
+        gap = rng.uniform(5.0, max(6.0, min(150.0, room)))
+        x_near = 0.0 if end > 0 else float(w)
+        y_near = wall_y[0 if end > 0 else w - 1] + sign * (gap + thick / 2)
+        slope = np.tan(tilt) + end * sign * np.tan(angle)
+        p0 = (x_near - 2000.0, y_near - 2000.0 * slope)
+        p1 = (x_near + 2000.0, y_near + 2000.0 * slope)
+        line_t = wall_t * rng.uniform(0.3, 0.85)
+        static *= 1 - (1 - line_t) * _line_mask((h, w), p0, p1, thick)
     if kind == "line" or every:
         upper = rng.random() < 0.5
         gap = rng.uniform(3.0, 150.0)

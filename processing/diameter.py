@@ -6,12 +6,19 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
    inside the region of interest, are each averaged along the axis into one intensity
    profile across the vessel. The axis is the one given, or the one :func:`detect_axis`
    finds on the first frame.
-2. Coarse vessel. On each line, the strongest bright-to-dark edge at least
-   ``min_diameter_px`` left of the strongest dark-to-bright edge of a Gaussian-derivative
-   profile (``edge_sigma_px``). For each wall, the lines that agree with the most other lines
-   (within ``coarse_tolerance_fraction`` of the profile) are the vessel's: lines that cross a
-   pin or a bubble lie elsewhere, and at a different place on each line. A least-squares
-   line through the agreeing lines' edges along the axis gives every line a coarse edge.
+2. Coarse vessel, lumen first. On each line (averaged with its two neighbours along the
+   axis), the dark bands; the lumen is a bright stretch between two bands with no band
+   inside it nearly as deep as they are, and the vessel's walls are those two bands: a dark
+   object outside a wall (suture, pin, hair, bubble, cannula) with background between it and
+   the wall is not one of them while the wall lies between it and the lumen. Of the possible
+   pairs, the one whose bands are alike, have background outside and the dimmer lumen inside,
+   and enclose a wide lumen (:func:`_lumen_walls`); each wall's coarse outer edge is where its
+   band meets the background. A line without a lumen (a closed vessel) falls back to the
+   strongest bright-to-dark edge at least ``min_diameter_px`` left of the strongest
+   dark-to-bright edge. For each wall, the straight course along the axis that the most lines
+   lie on (within ``coarse_tolerance_fraction`` of the profile; proposed by pairs of lines)
+   is the wall's: lines that cross a pin or a bubble lie elsewhere. A least-squares line
+   through those lines' edges gives every line a coarse edge.
 3. Outer edges. Within ``search_fraction`` of the coarse diameter (at least
    ``min_search_px``) of each coarse edge, the outermost falling (low side) / rising (high
    side) derivative extremum that reaches ``edge_fraction`` of the window's strongest,
@@ -20,8 +27,12 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
    to wall: the edge itself, at any blur. This is the wall's own boundary; a much fainter
    layer outside it (adventitia) is not counted in: it is resolved only in sharp focus
    (docs/diameter.md, "Where is the outer boundary?"). Lines whose two outer edges differ in
-   contrast by more than ``min_edge_balance`` allows are dropped (a wall out of view).
-4. Inner edges. Walking out from each line's centre, the first sample darker than the
+   contrast by more than ``min_edge_balance`` allows are dropped (a wall out of view). Under
+   blur the inner edge's lobe pulls the outer peak outwards; that shift is computed from the
+   two edges' heights, their distance and the blur (from the outer lobes) and removed
+   (:func:`_deblend_outer`).
+4. Inner edges. None on a line whose lumen is closed (``closed_lumen_fraction``). Walking
+   out from each line's centre, the first sample darker than the
    lumen (median grey of the central quarter on that side) by ``inner_level_fraction`` of the
    lumen-to-wall contrast; then the nearest rising-gradient peak within ``inner_refine_px``,
    parabola-refined, taken at a derivative scale of ``inner_sigma_wall_fraction`` of the
@@ -93,12 +104,24 @@ COLUMNS_UNITS = {
     "inner_spread": "um",
     "edge_snr": "1",
     "jump": "bool",
+    "inner_missing_reason": "code",
 }
 """Columns of the tables of :func:`track_frames` / :func:`track_video` and their units ("um"
 reads "px" when ``um_per_px`` is 1). ``center`` is the vessel's centreline across the axis
 (from the left / top image edge); ``*_spread`` the robust sigma of the per-line diameters
 about their trend; ``n_lines_*`` the lines that agree; ``edge_snr`` the outer edges' gradient
-over the noise; ``jump`` the temporal-consistency flag."""
+over the noise; ``jump`` the temporal-consistency flag; ``inner_missing_reason`` why
+``inner_diameter`` is NaN (:data:`INNER_MISSING_REASONS`; 0 where it is measured)."""
+
+INNER_MEASURED, INNER_NO_VESSEL, INNER_LUMEN_CLOSED, INNER_EDGES_DISAGREE, INNER_JUMP = range(5)
+INNER_MISSING_REASONS = {
+    INNER_MEASURED: "measured",
+    INNER_NO_VESSEL: "no vessel: the outer diameter is not measured either",
+    INNER_LUMEN_CLOSED: "lumen closed: the walls meet (no lumen brighter than the wall)",
+    INNER_EDGES_DISAGREE: "lumen open but too few scan lines agree on its edges",
+    INNER_JUMP: "rejected as a temporal jump (TrackerSettings.jumps='reject')",
+}
+"""Codes of the ``inner_missing_reason`` column and their meaning."""
 
 
 @dataclass(frozen=True)
@@ -113,8 +136,8 @@ class TrackerSettings:
     search_fraction: outer search windows reach this fraction of the coarse diameter either
         side of the coarse edges ...
     min_search_px: ... and at least this many pixels.
-    coarse_tolerance_fraction: lines whose coarse edges lie within this fraction of the
-        profile's length of each other agree.
+    coarse_tolerance_fraction: a line's coarse edge agrees with a straight course along the
+        axis within this fraction of the profile's length.
     min_diameter_px: narrowest vessel looked for (a pin is narrower), pixels.
     inner_level_fraction: fraction of the lumen-to-wall contrast below the lumen that marks
         the wall when walking out from the centre.
@@ -135,6 +158,9 @@ class TrackerSettings:
     min_edge_balance: a line whose weaker outer edge has less than this fraction of the
         stronger one's gradient is not measured (one wall out of view, a pin).
     full_contrast_snr: edge SNR at which the contrast score reaches 1.
+    closed_lumen_fraction: a frame whose lumen is brighter than its walls by less than this
+        fraction of the background's contrast to them (median over the lines) has its inner
+        diameter missing because the lumen is closed (``inner_missing_reason``).
     jump_mad: temporal jump threshold, robust sigmas of the frame-to-frame change.
     jumps: "flag" (keep the value, halve the confidence) or "reject" (NaN).
     smooth_frames: centred running-median window over frames; 0 or 1: no smoothing.
@@ -145,7 +171,7 @@ class TrackerSettings:
     edge_fraction: float = 0.5
     search_fraction: float = 0.05
     min_search_px: float = 6.0
-    coarse_tolerance_fraction: float = 0.02
+    coarse_tolerance_fraction: float = 0.01
     min_diameter_px: float = 20.0
     inner_level_fraction: float = 0.3
     inner_refine_px: int = 3
@@ -159,6 +185,7 @@ class TrackerSettings:
     min_edge_snr: float = 4.0
     min_edge_balance: float = 0.35
     full_contrast_snr: float = 10.0
+    closed_lumen_fraction: float = 0.15
     jump_mad: float = 6.0
     jumps: Literal["flag", "reject"] = "flag"
     smooth_frames: int = 0
@@ -179,6 +206,7 @@ class TrackerSettings:
             "min_spread_px",
             "min_edge_snr",
             "full_contrast_snr",
+            "closed_lumen_fraction",
             "jump_mad",
         )
         for name in positive:
@@ -298,19 +326,43 @@ def _derivative_noise_gain(sigma_px: float) -> float:
     return float(np.linalg.norm(x / sigma_px**2 * g / g.sum()))
 
 
+_AXIS_LINES = 16
+"""Scan lines laid along each candidate direction by :func:`detect_axis`."""
+
+
 def detect_axis(frame: np.ndarray, sigma_px: float = 2.0) -> Axis:
     """The vessel's direction in a (h, w) uint8 or uint16 frame: "vertical" or "horizontal".
 
-    Compares the gradient energy of the frame's two projections: a vertical vessel makes the
-    column means vary strongly across x while the row means hardly vary. The projections'
-    mean slopes are removed first, so a linear illumination gradient does not count.
+    The vessel is the structure with a lumen: scan lines are laid along each direction in
+    turn and the lumen found on each (step 2 of the method); the direction along which more
+    lines agree on the lumen's width (within 10 % of their median) is the vessel's. A
+    cannula's tie or a pin across the vessel is one dark band, with no lumen. When neither
+    direction has a clear majority (a closed vessel, no vessel), the gradient energy of the
+    frame's two projections decides: a vertical vessel makes the column means vary strongly
+    across x while the row means hardly vary (the projections' mean slopes removed, so a
+    linear illumination gradient does not count); ``sigma_px`` is that derivative's scale.
     """
-    image = _check_frames(np.asarray(frame))[0].astype(np.float32)
+    frames = _check_frames(np.asarray(frame))[:1]
+    agreeing = {}
+    for axis in ("vertical", "horizontal"):
+        geometry = scan_geometry(frames.shape[1:], axis, None, _AXIS_LINES, _DEFAULT.band_px)
+        profiles = _band_profiles(frames, geometry)
+        low, high = _lumen_walls(profiles, _DEFAULT.min_diameter_px, _BAND_FRACTION)
+        width = (high - low)[0]
+        typical = np.median(width[np.isfinite(width)]) if np.isfinite(width).any() else np.nan
+        with np.errstate(invalid="ignore"):
+            agreeing[axis] = int((np.abs(width - typical) <= 0.1 * typical).sum())
+    vertical, horizontal = agreeing["vertical"], agreeing["horizontal"]
+    if max(vertical, horizontal) >= _AXIS_LINES // 4 and abs(vertical - horizontal) >= 3:
+        found: Axis = "vertical" if vertical > horizontal else "horizontal"
+        log.debug("lines agreeing on a lumen: vertical %d, horizontal %d", vertical, horizontal)
+        return found
+    image = frames[0].astype(np.float32)
     energy = []
     for axis in (0, 1):  # axis 0: column means, a profile across x (vertical vessel)
         slope = _gaussian(image.mean(axis=axis)[None], sigma_px, order=1)[0]
         energy.append(float(np.var(slope)))
-    found: Axis = "vertical" if energy[0] >= energy[1] else "horizontal"
+    found = "vertical" if energy[0] >= energy[1] else "horizontal"
     log.debug("projection gradient energy across x %.3g, across y %.3g: %s", *energy, found)
     return found
 
@@ -515,38 +567,268 @@ def _robust_trend(
     return inlier, np.where(count > 0, mean, np.nan), spread, count
 
 
-def _coarse_vessel(
-    grad: np.ndarray, position: np.ndarray, min_diameter_px: float, tolerance_px: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Coarse outer edges on each line of (n, L, X) derivative profiles at ``position`` (L,).
+_BAND_WINDOW_PX = 48
+"""Reach either side of a dark band within which its surroundings' brightest level is taken
+(step 2): wider than a wall, narrower than a lumen seen with its far wall."""
 
-    Per line (on every other sample, for speed), the strongest falling edge at least
-    ``min_diameter_px`` left of the strongest rising edge (the pair with the largest rise
-    minus fall). For each of the two edges, the lines that agree with the most other lines
-    (within ``tolerance_px``) are the vessel's: lines crossing a pin or a bubble disagree
-    with them and, lying at other places on each line, with each other. A least-squares line
-    through those lines' edges along the axis (tilt, taper) gives every line's coarse edge.
-    Returns (low, high) (n, L) sample positions.
+_LEVEL_SIGMA_PX = 6.0
+"""Smoothing of the profile whose running maxima are a band's surroundings (step 2), pixels:
+more than the bands' own, since the lumen's texture has bright specks."""
+
+_LUMEN_STEP_PX = 3
+"""The lumen search (step 2) works on profiles averaged over this many samples."""
+
+_EDGE_REACH_PX = 48
+"""Reach of the walk out from a wall's darkest sample to its outer edge (step 2), pixels."""
+
+_BAND_FRACTION = 0.1
+"""Dark bands shallower than this fraction of their line's deepest are not looked at."""
+
+_MAX_BANDS = 8
+"""Darkest bands kept per scan line for the lumen search (step 2)."""
+
+_LUMEN_WIDE_FRACTION = 0.15
+"""Lumens narrower than this fraction of the profile's length score less, in proportion."""
+
+_LUMEN_CLEAR_FRACTION = 0.75
+"""A lumen holds no band deeper than this fraction of the shallower of its two walls."""
+
+
+def _running_max(values: np.ndarray, reach: int, side: Literal["before", "after"]) -> np.ndarray:
+    """Maximum of (..., X) ``values`` over [x - reach, x] ("before") or [x, x + reach]."""
+    flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1, values.shape[-1])
+    kernel = np.ones((1, reach + 1), np.uint8)
+    anchor = (reach, 0) if side == "before" else (0, 0)
+    return cv2.dilate(flat, kernel, anchor=anchor).reshape(values.shape)
+
+
+def _lumen_walls(
+    profiles: np.ndarray, min_diameter_px: float, band_fraction: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per line of (n, L, X) ``profiles``, the vessel's two walls found from its lumen.
+
+    On each profile (halved and smoothed), a dark band is a local minimum with its depth
+    below the brightest level within ``_BAND_WINDOW_PX`` on either side ("outside" and
+    "inside" depths); bands shallower than ``band_fraction`` of the line's deepest are
+    texture. Each line is first averaged with its two neighbours along the axis (the wall
+    is continuous along the vessel, the lumen's texture is not). The lumen is a bright
+    stretch between two bands at least ``min_diameter_px`` / 2 apart with no band inside it
+    deeper than ``_LUMEN_CLEAR_FRACTION`` of the shallower of the two, and its walls are
+    those two bands: a dark object beyond a wall, with background between it and the wall,
+    cannot be one of them while the wall lies between it and the lumen. Of those pairs, the
+    one scored highest by depth x balance (two walls of one vessel are alike; a suture or pin
+    is not like the wall beside it) x each band's outward asymmetry (a wall has background
+    outside and the dimmer lumen inside; the background between a suture and the wall is
+    not a lumen) x width (up to ``_LUMEN_WIDE_FRACTION`` of the profile: a bright stripe
+    between two dark layers of one wall is not a lumen). Each wall's coarse outer edge is
+    where its band, walked out from its darkest sample, is back half-way up to the
+    background outside it.
+
+    Returns (low, high) outer-edge sample positions (n, L); NaN where a line holds no such
+    pair (a closed vessel, no vessel).
     """
+    n, n_lines, width = profiles.shape
+    q = _LUMEN_STEP_PX
+    m = width // q
+    flat = np.ascontiguousarray(profiles[..., : m * q]).reshape(-1, m * q)
+    sub = cv2.resize(flat, (m, flat.shape[0]), interpolation=cv2.INTER_AREA)
+    sub = sub.reshape(n, n_lines, m)
+    if n_lines >= 3:
+        # Each line with its neighbours along the axis: the lumen's texture averages out,
+        # a wall (continuous along the vessel) does not.
+        padded = np.concatenate([sub[:, :1], sub, sub[:, -1:]], axis=1)
+        sub = (padded[:, :-2] + padded[:, 1:-1] + padded[:, 2:]) / 3.0
+    smooth = _gaussian(sub, 2.0 / q, order=0)
+    # The levels around a band from a smoother profile: the lumen's texture has bright specks.
+    broad = _gaussian(sub, _LEVEL_SIGMA_PX / q, order=0)
+    reach = _BAND_WINDOW_PX // (2 * q)
+    before = _running_max(broad, reach, "before")
+    after = _running_max(broad, reach, "after")
+    minimum = np.zeros(smooth.shape, bool)
+    minimum[..., 1:-1] = (smooth[..., 1:-1] <= smooth[..., :-2]) & (
+        smooth[..., 1:-1] < smooth[..., 2:]
+    )
+    depth = np.where(minimum, np.minimum(before, after) - smooth, 0.0)
+    depth = np.where(depth >= band_fraction * depth.max(axis=-1, keepdims=True), depth, 0.0)
+    k = min(_MAX_BANDS, smooth.shape[-1])
+    pos = np.sort(np.argpartition(-depth, k - 1, axis=-1)[..., :k], axis=-1)
+    d, out_lo, out_hi, level = (
+        np.take_along_axis(a, pos, axis=-1) for a in (depth, before, after, smooth)
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # Low wall: outside is before it; high wall: outside is after it. A wall has the
+        # background outside and the dimmer lumen inside.
+        asym_lo = np.clip((out_lo - level) / (out_hi - level), 0, 2)
+        asym_hi = np.clip((out_hi - level) / (out_lo - level), 0, 2)
+    # Every pair a < b of the k bands with no band inside nearly as deep as the shallower:
+    # inside's depth below the lumen's bright level by the two walls (a narrow gap of
+    # background beside a wall can be dimmer than that, so not below its own surroundings).
+    score = np.zeros(d.shape[:-1] + (k, k))
+    band_level = np.where(d > 0, level, np.inf)
+    for i in range(k - 1):
+        darkest = np.full(d.shape[:-1], np.inf, np.float32)
+        for j in range(i + 1, k):
+            shallower = np.minimum(d[..., i], d[..., j])
+            bright = np.maximum(out_hi[..., i], out_lo[..., j])
+            ok = (
+                (shallower > 0)
+                & (bright - darkest < _LUMEN_CLEAR_FRACTION * shallower)
+                & (pos[..., j] - pos[..., i] >= 0.5 * min_diameter_px / q)
+            )
+            with np.errstate(invalid="ignore", divide="ignore"):
+                balance = shallower / np.maximum(d[..., i], d[..., j])
+            # A lumen is wide: a bright stripe between two dark layers of one wall is not one.
+            wide = np.minimum(1.0, (pos[..., j] - pos[..., i]) / (_LUMEN_WIDE_FRACTION * m))
+            value = shallower * balance * asym_lo[..., i] * asym_hi[..., j] * wide
+            score[..., i, j] = np.where(ok, np.nan_to_num(value), 0.0)
+            darkest = np.minimum(darkest, band_level[..., j])
+    flat = score.reshape(score.shape[:-2] + (k * k,))
+    pick = np.argmax(flat, axis=-1)
+    best_score = np.take_along_axis(flat, pick[..., None], axis=-1)[..., 0]
+    found = best_score > 0
+    edges = []
+    walls = (((pick // k)[..., None], before, -1), ((pick % k)[..., None], after, 1))
+    steps = np.arange(1, _EDGE_REACH_PX // q + 1)
+    for j, outside, step in walls:
+        centre = np.take_along_axis(pos, j, axis=-1)[..., 0]
+        floor = np.take_along_axis(level, j, axis=-1)[..., 0]
+        top = np.take_along_axis(outside, centre[..., None], axis=-1)[..., 0]
+        mid = 0.5 * (floor + top)
+        # Walking out from the band's darkest sample (only as far as a wall reaches).
+        walk = np.clip(centre[..., None] + step * steps, 0, smooth.shape[-1] - 1)
+        bright = np.take_along_axis(smooth, walk, axis=-1) > mid[..., None]
+        first = np.argmax(bright, axis=-1)
+        cross = np.where(bright.any(axis=-1), centre + step * (first + 1), centre)
+        cross = np.clip(cross, 0, smooth.shape[-1] - 1)
+        # Interpolate between the last dark and the first bright sample; sample k of the
+        # decimated profile is the mean of the samples qk ... qk + q - 1.
+        inside = np.clip(cross - step, 0, smooth.shape[-1] - 1)
+        y0 = np.take_along_axis(smooth, inside[..., None], axis=-1)[..., 0]
+        y1 = np.take_along_axis(smooth, cross[..., None], axis=-1)[..., 0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.clip((mid - y0) / (y1 - y0), 0, 1)
+        edges.append(np.where(found, q * (inside + step * frac) + 0.5 * (q - 1), np.nan))
+    return edges[0], edges[1]
+
+
+def _deblend_outer(
+    strength: np.ndarray,
+    sign: float,
+    outer_u: np.ndarray,
+    inner_u: np.ndarray,
+    sigma_px: float,
+    cross: np.ndarray,
+    thin_wall_px: float,
+) -> np.ndarray:
+    """Outer edges (n, L) freed of the pull of the wall's inner edge under blur.
+
+    ``sign`` x ``strength`` (n, L, U) is the falling derivative at ``sigma_px`` in one wall's
+    inward coordinate u, ``outer_u`` its peak (the measured outer edge) and ``inner_u`` the inner
+    edge. Blurred, the wall is a falling step (height c) at a and a rising one (c') at b: the
+    derivative is c g(u - a) - c' g(u - b) with g a Gaussian of the total blur sigma, whose
+    falling peak lies outwards of a by delta solving c delta g(delta) = c' (delta - w)
+    g(delta - w), w = b - a: up to a pixel per wall when the wall is not much thicker than the
+    blur. sigma is found per frame from the outer lobes (median over the lines of the fall
+    of the derivative 2 samples outside each peak), c and c' from the two peaks' heights.
+    Lines whose wall is under ``thin_wall_px`` (measured at another scale) are left alone.
+    """
+    width = strength.shape[-1]
+    take = lambda a, i: sign * np.take_along_axis(a, i[..., None], axis=-1)[..., 0]  # noqa: E731
+    peak = np.clip(np.round(np.nan_to_num(outer_u)), 2, width - 1).astype(np.intp)
+    s0, s2 = take(strength, peak), take(strength, peak - 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        usable = (
+            (np.isfinite(outer_u) & np.isfinite(inner_u) & (cross - outer_u >= thin_wall_px))
+            & (s0 > 0)
+            & (s2 > 0)
+        )
+        spread = ((peak - 2 - outer_u) ** 2 - (peak - outer_u) ** 2) / (
+            2 * (np.log(s0) - np.log(s2))
+        )
+    spread = np.where(usable & (spread > 0), spread, np.nan)
+    var = np.maximum(np.nan_to_num(_nanmedian_rows(spread), nan=sigma_px**2), sigma_px**2)
+    var = var[:, None]
+    # The two steps' heights from the two peaks' (the inner one at this scale too).
+    inner = np.clip(np.round(np.nan_to_num(inner_u)), 0, width - 1).astype(np.intp)
+    rise = -take(strength, inner)
+    w = inner_u - outer_u
+    g0 = 1.0 / np.sqrt(2 * np.pi * var)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        gw = g0 * np.exp(-(w**2) / (2 * var))
+        det = g0**2 - gw**2
+        c = (g0 * s0 + gw * rise) / det
+        c_in = (g0 * rise + gw * s0) / det
+        delta = _peak_offset(c, c_in, w, var)
+        ok = usable & (c > 0) & (c_in > 0) & np.isfinite(delta) & (np.abs(delta) < 0.25 * w)
+    return np.where(ok, outer_u - delta, outer_u)
+
+
+def _peak_offset(c: np.ndarray, c_other: np.ndarray, w: np.ndarray, var: np.ndarray):
+    """Offset delta from its step of the peak of c g(d) - c_other g(d - w) (Gaussians of
+    variance ``var``, steps w apart): the root near 0 of c d g(d) = c_other (d - w) g(d - w),
+    by Newton's method."""
+    delta = np.zeros_like(w)
+    for _ in range(4):
+        e0 = np.exp(-(delta**2) / (2 * var))
+        e1 = np.exp(-((delta - w) ** 2) / (2 * var))
+        h = c * delta * e0 - c_other * (delta - w) * e1
+        dh = c * e0 * (1 - delta**2 / var) - c_other * e1 * (1 - (delta - w) ** 2 / var)
+        delta = delta - h / dh
+    return delta
+
+
+def _edge_pair(grad: np.ndarray, min_diameter_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per line of (n, L, X) derivative profiles (on every other sample, for speed), the
+    strongest falling edge at least ``min_diameter_px`` left of the strongest rising edge
+    (the pair with the largest rise minus fall): the vessel's outer edges where no lumen is
+    seen (a closed vessel is one dark band). Returns (low, high) sample positions."""
     sub = np.ascontiguousarray(grad[..., ::2])
     gap = max(1, int(np.ceil(min_diameter_px / 2)))
     best_fall = np.minimum.accumulate(sub, axis=-1)
     rise = np.argmax(sub[..., gap:] - best_fall[..., :-gap], axis=-1) + gap
     before = np.arange(sub.shape[-1]) <= (rise - gap)[..., None]
     fall = np.argmin(np.where(before, sub, np.inf), axis=-1)
-    out = []
-    for edge in (2.0 * fall, 2.0 * rise):
-        agree = np.abs(edge[:, :, None] - edge[:, None, :]) <= tolerance_px
-        best = np.argmax(agree.sum(axis=-1), axis=-1)
-        member = np.take_along_axis(agree, best[:, None, None], axis=1)[:, 0].astype(np.float64)
-        count = member.sum(axis=1, keepdims=True)
-        y = position - (member * position).sum(axis=1, keepdims=True) / count
+    return 2.0 * fall, 2.0 * rise
+
+
+_MAX_COURSE_LINES = 12
+"""Beyond this many lines, straight courses are proposed by pairs of every other line."""
+
+_MAX_TILT_SLOPE = np.tan(np.radians(20.0))
+"""Steepest course of a wall across the scan lines that step 2 considers (the method holds
+to about 15 degrees)."""
+
+
+def _consensus(edge: np.ndarray, position: np.ndarray, tolerance_px: float) -> np.ndarray:
+    """One edge (n, L) per line, NaN = none, made one straight course along the axis.
+
+    Every pair of lines proposes a straight course (the wall's tilt, a taper) no steeper than
+    ``_MAX_TILT_SLOPE``; the course that most lines lie within ``tolerance_px`` of is the
+    wall's: lines crossing a pin or a bubble lie elsewhere, and at a different place on each
+    line. A least-squares line through those lines' edges along ``position`` (L,) gives
+    every line's edge (n, L).
+    """
+    i, j = np.triu_indices(edge.shape[1], k=1)
+    if edge.shape[1] > _MAX_COURSE_LINES:
+        # Courses proposed by pairs of every other line only (their slopes are as good).
+        even = (i % 2 == 0) & (j % 2 == 0)
+        i, j = i[even], j[even]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (edge[:, j] - edge[:, i]) / (position[j] - position[i])
+        course = edge[:, i, None] + slope[..., None] * (position - position[i, None])
+        near = np.abs(edge[:, None, :] - course) <= tolerance_px
+    near &= (np.abs(slope) <= _MAX_TILT_SLOPE)[..., None]
+    best = np.argmax(near.sum(axis=-1), axis=-1)
+    member = np.take_along_axis(near, best[:, None, None], axis=1)[:, 0].astype(np.float64)
+    count = member.sum(axis=1, keepdims=True)
+    values = np.nan_to_num(edge)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centre = (member * position).sum(axis=1, keepdims=True) / count
+        y = position - centre
         sxx = (member * y**2).sum(axis=1, keepdims=True)
-        mean = (member * edge).sum(axis=1, keepdims=True) / count
-        with np.errstate(invalid="ignore", divide="ignore"):
-            slope = (member * y * (edge - mean)).sum(axis=1, keepdims=True) / sxx
-        out.append(mean + np.where(sxx > 0, slope, 0.0) * y)
-    return out[0], out[1]
+        mean = (member * values).sum(axis=1, keepdims=True) / count
+        fit = (member * y * (values - mean)).sum(axis=1, keepdims=True) / sxx
+    return mean + np.where(sxx > 0, fit, 0.0) * y
 
 
 def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> LineEdges:
@@ -562,9 +844,17 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
 
     # Step 2, coarse vessel.
     line_pos = geometry.line_center_px
-    coarse_low, coarse_high = _coarse_vessel(
-        grad, line_pos, s.min_diameter_px, s.coarse_tolerance_fraction * width
-    )
+    wall_low, wall_high = _lumen_walls(profiles, s.min_diameter_px, _BAND_FRACTION)
+    no_lumen = ~(np.isfinite(wall_low) & np.isfinite(wall_high))
+    if no_lumen.any():
+        fall, rise = _edge_pair(grad, s.min_diameter_px)
+        wall_low, wall_high = (
+            np.where(no_lumen, fall, wall_low),
+            np.where(no_lumen, rise, wall_high),
+        )
+    tolerance = s.coarse_tolerance_fraction * width
+    coarse_low = _consensus(wall_low, line_pos, tolerance)
+    coarse_high = _consensus(wall_high, line_pos, tolerance)
     reach = np.maximum(s.search_fraction * (coarse_high - coarse_low), s.min_search_px)
     centre = np.clip(np.round(0.5 * (coarse_low + coarse_high)), 0, width - 1)
     low_window = (np.floor(coarse_low - reach), np.minimum(np.ceil(coarse_low + reach), centre))
@@ -607,7 +897,7 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     lo_x = np.where(found, outer_low - a0, 0.0)
     hi_x = np.where(found, outer_high - a0, 0.0)
     mid_x = np.round(0.5 * (lo_x + hi_x)).astype(np.intp)
-    crosses = []
+    crosses, openness = [], []
     for side, outer_u, mid_u, quarter in (
         (sides[0], u_low, mid_x, (0.25, 0.5)),
         (sides[1], u_high, b1 - 1 - a0 - mid_x, (0.5, 0.75)),
@@ -618,9 +908,20 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         in_wall = (u >= outer_u[..., None]) & (u <= mid_u[..., None])
         wall = np.where(in_wall, side, np.inf).min(axis=-1)
         level = lumen - s.inner_level_fraction * (lumen - wall)
+        # How open the lumen is: its grey above the wall's, over the background's (just
+        # outside the outer edge) above the wall's; about 0 where the walls meet.
+        just_out = np.clip(np.nan_to_num(outer_u) - 3, 0, side.shape[-1] - 1).astype(np.intp)
+        outside = np.take_along_axis(side, just_out[..., None], axis=-1)[..., 0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            openness.append((lumen - wall) / (outside - wall))
         start = np.where(found, np.minimum(mid_u, side.shape[-1] - 1), 0)
         stop = np.where(found, np.floor(outer_u + s.min_wall_px), 0).astype(np.intp)
         crosses.append(_first_below(side, start, stop, level))
+    # No inner edges on a line whose lumen is closed (the walls meet): what the walk finds
+    # there is noise.
+    with np.errstate(invalid="ignore"):
+        line_open = np.minimum(*openness) >= s.closed_lumen_fraction
+    crosses = [np.where(line_open, c, -1) for c in crosses]
     # The rising-gradient peak nearest the crossing, at a derivative scale that resolves the
     # step into the lumen from the wall's own brightening towards it: the smallest of
     # edge_sigma_px, edge_sigma_px - 0.25, ..., min_inner_sigma_px not below
@@ -666,6 +967,14 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         else:
             fall = np.flip(_gaussian_span(profiles, s.min_inner_sigma_px, b1 - u1, b1 - u0), -1)
             u_high = np.where(thin, u0 + _peak_near(fall, near - u0, 1), u_high)
+    # On the whole profiles (the lobe outside an edge may lie outside the crop), u + offset.
+    u_low, u_high = (
+        _deblend_outer(f, sign, u + off, i + off, s.edge_sigma_px, c + off, s.thin_wall_px) - off
+        for f, sign, u, i, c, off in (
+            (grad, -1.0, u_low, inner_u[0], crosses[0], a0),
+            (np.flip(grad, -1), 1.0, u_high, inner_u[1], crosses[1], width - b1),
+        )
+    )
     outer_low = a0 + u_low
     outer_high = b1 - 1 - u_high
     outer_in, outer_w, outer_spread, n_outer = _robust_trend(
@@ -696,6 +1005,7 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     contrast = np.clip(np.nan_to_num(snr) / s.full_contrast_snr, 0.0, 1.0)
     visible = np.nan_to_num(snr) >= s.min_edge_snr
     min_lines = max(2.0, s.min_line_fraction * n_lines)
+    lumen_open = _nanmedian_rows(np.where(found, np.minimum(*openness), np.nan))
     outer_ok = visible & (n_outer >= min_lines)
     inner_ok = visible & (n_inner >= min_lines)
 
@@ -706,6 +1016,11 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
             "inner_px": np.where(inner_ok, inner_w * cos_tilt, np.nan),
             "confidence": np.where(outer_ok, n_outer / n_lines * contrast, 0.0),
             "inner_confidence": np.where(inner_ok, n_inner / n_lines * contrast, 0.0),
+            "inner_missing_reason": np.select(
+                [inner_ok, ~outer_ok, lumen_open < s.closed_lumen_fraction],
+                [INNER_MEASURED, INNER_NO_VESSEL, INNER_LUMEN_CLOSED],
+                INNER_EDGES_DISAGREE,
+            ),
             "center_px": np.where(outer_ok, mean_centre + offset, np.nan),
             "tilt_deg": np.degrees(np.arctan(slope)),
             "n_lines_outer": n_outer,
@@ -751,7 +1066,9 @@ def _finish(per_frame: pd.DataFrame, um_per_px: float, s: TrackerSettings) -> pd
     confidence = per_frame["confidence"].to_numpy(float)
     inner_confidence = per_frame["inner_confidence"].to_numpy(float)
     jump = _jumps(outer, s.jump_mad) | _jumps(inner, s.jump_mad)
+    reason = per_frame["inner_missing_reason"].to_numpy(int)
     if s.jumps == "reject":
+        reason = np.where(jump & np.isfinite(inner), INNER_JUMP, reason)
         outer, inner = np.where(jump, np.nan, outer), np.where(jump, np.nan, inner)
         confidence, inner_confidence = (
             np.where(jump, 0.0, c) for c in (confidence, inner_confidence)
@@ -765,6 +1082,7 @@ def _finish(per_frame: pd.DataFrame, um_per_px: float, s: TrackerSettings) -> pd
             pd.Series(v).rolling(s.smooth_frames, center=True, min_periods=1).median().to_numpy()
             for v in (outer, inner)
         )
+        reason = np.where(np.isfinite(inner), INNER_MEASURED, reason)
     out = pd.DataFrame(
         {
             "outer_diameter": outer * um_per_px,
@@ -779,6 +1097,7 @@ def _finish(per_frame: pd.DataFrame, um_per_px: float, s: TrackerSettings) -> pd
             "inner_spread": per_frame["inner_spread_px"].to_numpy(float) * um_per_px,
             "edge_snr": per_frame["edge_snr"].to_numpy(float),
             "jump": jump,
+            "inner_missing_reason": reason,
         }
     )
     out.index.name = "frame"

@@ -10,7 +10,8 @@ covariances Qn = 1e-2 I2, Rn = 1e-3 diag(0.1413, 0.1413).
 A design is stored as ``gains.json`` (``save_gains`` / ``load_gains``; a protocol runs with it
 through ``controller.gains``) and as the original firmware's C header
 (``control.c_header``). ``preview`` runs the designed controller on a protocol in the
-simulator through ``elps.acquisition.session.acquire`` and ``preview_figure`` plots that run.
+simulator through ``elps.acquisition.session.acquire`` (``preview_protocol`` checks that
+protocol beforehand) and ``preview_figure`` plots that run.
 
 gains.json layout (JSON object; matrices as lists of rows)::
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,8 +51,16 @@ from elps.acquisition.control.mpc import (
     kalman_predictor_gain,
     prediction_matrices,
 )
+from elps.acquisition.protocol import (
+    Protocol,
+    load_protocol,
+    parse_protocol,
+    protocol_path,
+    resolved_config,
+)
 from elps.errors import InputError
 from elps.files import read_json, read_text
+from elps.rundir import write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -365,33 +375,58 @@ class Preview:
     rms_Pavg_cmH2O: float
 
 
+def preview_protocol(
+    protocol: str | Path, design: Design, gains_file: str = "gains.json"
+) -> Protocol:
+    """The protocol a preview of ``design`` runs: ``protocol`` (a YAML file or the name of a
+    shipped one, ``fig4_triad``) at the design's loop rate and horizon, without the camera,
+    its controller running ``gains_file`` (a path relative to the preview's protocol file).
+
+    Checked as every protocol is (``ProtocolError`` for one that cannot run at that rate), so
+    that ``elps-design`` can refuse before it writes anything. Returns the
+    ``elps.acquisition.protocol.Protocol``; its ``source_text`` is the preview's YAML.
+    """
+    path = protocol_path(protocol)
+    config = resolved_config(load_protocol(path))
+    config["loop_rate_hz"] = design.rate_hz
+    config["controller"]["Hp"] = design.Hp
+    config["controller"]["gains"] = gains_file
+    config["camera"]["enabled"] = False
+    return parse_protocol(
+        yaml.safe_dump(config, sort_keys=False),
+        source=f"{path} (at the design's {design.rate_hz:g} Hz, Hp = {design.Hp})",
+        base_dir=path.parent,
+    )
+
+
 def preview(
     gains_path: str | Path,
     protocol: str | Path,
     run_dir: str | Path,
     seed: int | None = None,
+    progress: bool = False,
 ) -> Preview:
     """Run the gains of ``gains_path`` on ``protocol`` in the simulator (no camera).
 
     ``protocol`` is a protocol YAML or the name of a shipped one (``fig4_triad``). The run goes
-    through ``elps.acquisition.session.acquire`` with the protocol's loop rate set to the
-    gains' rate and ``controller.gains`` set to ``gains_path``; ``run_dir`` is written.
+    through ``elps.acquisition.session.acquire`` with the protocol of ``preview_protocol``,
+    written beside ``run_dir`` as ``<run_dir name>_protocol.yaml``, naming ``gains_path``
+    relative to itself (the pair can move together); ``run_dir`` is written. ``progress``
+    shows the run's progress bar. A run that does not complete is an InputError (Ctrl-C:
+    KeyboardInterrupt).
     """
     # imported here: session imports this module to run gains.json
-    from elps.acquisition.protocol import load_protocol, protocol_path, resolved_config
     from elps.acquisition.session import acquire
 
     gains_path = Path(gains_path).resolve()
-    rate_hz = load_gains(gains_path).rate_hz
-    config = resolved_config(load_protocol(protocol_path(protocol)))
-    config["loop_rate_hz"] = rate_hz
-    config["camera"]["enabled"] = False
-    config["controller"]["gains"] = str(gains_path)
     run_dir = Path(run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     variant = run_dir.parent / f"{run_dir.name}_protocol.yaml"
-    variant.write_text(yaml.safe_dump(config, sort_keys=False))
-    acquire(variant, run_dir, seed=seed, backend="sim", progress=False)
+    gains_file = os.path.relpath(gains_path, variant.parent.resolve())
+    variant.write_text(preview_protocol(protocol, load_gains(gains_path), gains_file).source_text)
+    outcome = acquire(variant, run_dir, seed=seed, backend="sim", progress=progress).outcome
+    advice = "try another --protocol, or --no-preview"
+    outcome.require_completed(f"preview on {protocol}: the run", advice)
     ds = elps.open_run(run_dir)
     settled = ds.time.values >= PREVIEW_SETTLE_S
     rms = [
@@ -399,6 +434,25 @@ def preview(
         for y in ("dP", "Pavg")
     ]
     return Preview(run_dir=run_dir, rms_dP_cmH2O=rms[0], rms_Pavg_cmH2O=rms[1])
+
+
+def relocate_preview(run_dir: str | Path, old_folder: str | Path, new_folder: str | Path) -> None:
+    """Point the files a preview run recorded (its metadata's ``protocol_file`` and
+    ``gains.file``) from under ``old_folder`` to under ``new_folder``: for a design written
+    in ``old_folder`` and then moved to ``new_folder`` as a whole (``elps-design`` writes a
+    staging folder and moves it into place once complete)."""
+    path = Path(run_dir) / "metadata.json"
+    meta = read_json(path, "run metadata")
+    old, new = Path(old_folder).resolve(), Path(new_folder).resolve()
+
+    def moved(recorded: str | None) -> str | None:
+        if recorded is None or not Path(recorded).is_relative_to(old):
+            return recorded
+        return str(new / Path(recorded).relative_to(old))
+
+    meta["protocol_file"] = moved(meta.get("protocol_file"))
+    meta["gains"]["file"] = moved(meta["gains"].get("file"))
+    write_json_atomic(path, meta)
 
 
 def preview_figure(result: Preview, path: str | Path, title: str = "") -> Path:
@@ -441,7 +495,9 @@ __all__ = [
     "load_gains",
     "preview",
     "preview_figure",
+    "preview_protocol",
     "read_weights",
+    "relocate_preview",
     "save_gains",
     "write_gains_header",
 ]

@@ -183,6 +183,15 @@ def test_axis_found_from_the_image():
         assert detect_axis(frame) == axis
 
 
+@pytest.mark.parametrize("vertical", [False, True], ids=["horizontal", "vertical"])
+@pytest.mark.parametrize(("kind", "seed"), [("cannula", 0), ("cannula", 7), ("all", 7), ("all", 9)])
+def test_axis_found_past_a_cannula_and_its_tie(kind, seed, vertical):
+    # The tie across the vessel made the frame's projections point the wrong way (these four
+    # scenes gave the wrong axis); the tie has no lumen, the vessel has.
+    scene = scenes.render(kind, seed, n_frames=1, vertical=vertical)
+    assert detect_axis(scene.frames[0]) == scene.axis
+
+
 def _pinned_sequence(n_frames: int, seed: int, **pin) -> tuple[np.ndarray, np.ndarray]:
     """``bench.sequence`` of a horizontal vessel with a dissection pin (``bench.add_pin``
     options ``pin``) by the low wall of every frame: (frames, true outer diameters px)."""
@@ -238,6 +247,8 @@ def test_single_frame_jump_is_flagged_or_rejected_but_a_contraction_is_not():
     rejected = track_frames(frames, settings=TrackerSettings(jumps="reject"))
     assert np.isnan(rejected["outer_diameter"].iloc[5])
     assert rejected["outer_diameter"].drop(index=5).notna().all()
+    assert rejected["inner_missing_reason"].iloc[5] == diameter.INNER_JUMP
+    assert (flagged["inner_missing_reason"] == diameter.INNER_MEASURED).all()
 
 
 def test_optional_running_median():
@@ -316,6 +327,16 @@ def test_real_artery_against_vasotracker(artery):
     assert np.all(np.isfinite(inner[low - 3 : low + 4]))
     assert ours["inner_confidence"].iloc[low - 3 : low + 4].min() > 0.7
     assert abs(inner[low] - theirs["avg_inner_diam_px"].iloc[low]) < 8
+
+
+@needs_artery
+def test_real_artery_inner_diameter_within_3_percent_of_vasotracker(artery):
+    # Inner edges found by walking inwards from the wall read this artery's inner median
+    # 1.096 of VasoTracker 2's; the acceptance is 3 %.
+    ours, theirs = artery
+    ratio = ours["inner_diameter"].median() / theirs["avg_inner_diam_px"].median()
+    assert abs(ratio - 1) < 0.03
+    assert (ours["inner_missing_reason"] == diameter.INNER_MEASURED).all()
 
 
 @pytest.fixture(scope="module")
@@ -544,6 +565,56 @@ def test_distractor_family_meets_the_acceptance(kind, seed):
     assert errors["inner_coverage"] >= 0.98
     for name, limit in limits.items():
         assert errors[name] <= limit, (name, errors)
+
+
+PARALLEL_SEEDS = tuple(range(2, 10))
+"""Further seeds of the parallel line (the family test has 0 and 1): 5-150 px outside a
+wall, 0-5 degrees to it, darker than it, the gap widening as the vessel contracts."""
+
+
+@pytest.mark.parametrize("seed", PARALLEL_SEEDS)
+def test_a_dark_line_parallel_to_the_wall_is_not_taken_for_it(seed):
+    # The real suture case: the outermost (and darkest) edge beside the vessel is a line with
+    # background between it and the wall; taken as the wall it read 75-145 px too wide.
+    scene = scenes.render("parallel_line", seed, n_frames=8)
+    errors = scenes.errors(scene, track_frames(scene.frames, axis=scene.axis))
+    assert errors["inner_coverage"] == 1.0
+    assert errors["outer_rms_px"] <= 0.5 and errors["outer_worst_px"] <= 2.0, errors
+    assert errors["inner_rms_px"] <= 1.0, errors
+
+
+def _band_frame(bands: list[tuple[float, float, float]], rng) -> np.ndarray:
+    """A 640 x 480 frame of horizontal bands (top px, bottom px, transmission) on a bright
+    background, blurred by 1 px, noise 2 grey levels."""
+    y = np.arange(480, dtype=np.float64)[:, None]
+    image = np.ones((480, 640))
+    for top, bottom, transmission in bands:
+        cover = np.clip(np.minimum(y + 1, bottom) - np.maximum(y, top), 0, 1)
+        image -= (1 - transmission) * cover
+    image = cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0) * 200
+    return np.clip(np.round(image + rng.normal(0, 2, image.shape)), 0, 255).astype(np.uint8)
+
+
+def test_inner_missing_reason_says_why_the_inner_diameter_is_missing():
+    rng = np.random.default_rng(0)
+    frames = np.stack(
+        [
+            _band_frame([(180, 192, 0.55), (192, 288, 0.93), (288, 300, 0.55)], rng),  # open
+            _band_frame([(220, 260, 0.55)], rng),  # walls met: one dark band
+            np.clip(200 + rng.normal(0, 2, (480, 640)), 0, 255).astype(np.uint8),  # none
+        ]
+    )
+    table = track_frames(frames, axis="horizontal")
+    np.testing.assert_allclose(table["outer_diameter"].iloc[:2], [120.0, 40.0], atol=0.2)
+    assert table["inner_diameter"].iloc[0] == pytest.approx(96.0, abs=0.3)
+    assert table["inner_diameter"].iloc[1:].isna().all()
+    assert table["inner_missing_reason"].tolist() == [
+        diameter.INNER_MEASURED,
+        diameter.INNER_LUMEN_CLOSED,
+        diameter.INNER_NO_VESSEL,
+    ]
+    assert set(diameter.INNER_MISSING_REASONS) == set(range(5))
+    assert table.attrs["units"]["inner_missing_reason"] == "code"
 
 
 def test_sixteen_bit_frames_keep_their_precision():

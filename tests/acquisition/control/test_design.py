@@ -15,6 +15,7 @@ from elps.acquisition.control.design import (
     design,
     load_gains,
     preview,
+    preview_protocol,
     read_weights,
     save_gains,
     write_gains_header,
@@ -201,19 +202,43 @@ def test_runs_refuse_gains_for_another_rate_or_horizon(reference, write_protocol
     assert not (tmp_path / "r").exists() and not (tmp_path / "h").exists()
 
 
-def test_preview_tracks_a_step_on_the_simulator(reference, write_protocol, tmp_path):
-    rig_like = design(reference, rate_hz=RATE_HZ)
-    gains = save_gains(rig_like, tmp_path / "gains.json")
-    protocol = write_protocol(small_protocol(), "p.yaml")
+@pytest.mark.parametrize(("kind", "dP_rms_range"), [("auto", (0, 0.03)), ("paper", (0.05, 0.4))])
+def test_preview_tracks_a_step_on_the_simulator(
+    reference, write_protocol, tmp_path, kind, dP_rms_range
+):
+    """The preview runs the protocol's controller.kind: by default the offset-free law, which
+    removes the error the reference model's slow leak mode leaves under the paper's law (dP
+    about 0.2 cmH2O low, session.py)."""
+    gains = save_gains(design(reference, rate_hz=RATE_HZ), tmp_path / "gains.json")
+    protocol = write_protocol(small_protocol(controller={"kind": kind}), "p.yaml")
     result = preview(gains, protocol, tmp_path / "run")
     ds = elps.open_run(result.run_dir)
     assert ds.attrs["loop_rate_hz"] == RATE_HZ and "true_dP" in ds
     settled = ds.time.values >= 1.0
     err = (ds.true_dP - ds.dP_ref).values[settled]
     assert result.rms_dP_cmH2O == pytest.approx(np.sqrt(np.mean(err**2)))
-    # the reference model's slow leak mode leaves dP about 0.2 cmH2O low (session.py)
-    assert 0.05 < result.rms_dP_cmH2O < 0.4
+    assert dP_rms_range[0] < result.rms_dP_cmH2O < dP_rms_range[1]
     assert result.rms_Pavg_cmH2O < 0.3
+
+
+def test_the_preview_runs_at_the_designs_rate_and_horizon(reference, write_protocol, tmp_path):
+    short = design(reference, rate_hz=RATE_HZ, Hp=4)
+    protocol = write_protocol(small_protocol(), "p.yaml")  # controller.Hp 5, loop rate 160 Hz
+    checked = preview_protocol(protocol, short)
+    assert (checked.loop_rate_hz, checked.controller.Hp) == (RATE_HZ, 4)
+    assert not checked.camera.enabled and checked.controller.gains == "gains.json"
+    result = preview(save_gains(short, tmp_path / "gains.json"), protocol, tmp_path / "run")
+    meta = json.loads((result.run_dir / "metadata.json").read_text())
+    assert meta["status"] == "completed" and meta["gains"]["Hp"] == 4
+    assert "gains: gains.json" in (tmp_path / "run_protocol.yaml").read_text()
+
+
+def test_a_preview_protocol_is_refused_before_anything_is_written(loop_design, tmp_path):
+    with pytest.raises(InputError, match="no sample protocol 'nonexist'"):
+        preview_protocol("nonexist", loop_design)
+    with pytest.raises(InputError, match="missing.yaml: protocol file not found"):
+        preview_protocol(tmp_path / "missing.yaml", loop_design)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_cli_writes_its_files(write_protocol, tmp_path, capsys):

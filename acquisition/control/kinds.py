@@ -1,0 +1,96 @@
+"""Which control law a run uses (``controller.kind``) and the per-tick controller of each.
+
+- ``paper``: the paper's MPC and Kalman predictor (Eqs. 2-8, ``control.mpc``), no integral
+  action; what the original firmware runs on the board.
+- ``offset_free``: the same cost and weights on a disturbance-augmented model with a
+  steady-state target each tick (``control.offset_free``): no steady error under a constant
+  mismatch between the model and the rig.
+- ``constrained``: the offset-free cost with the drive, rate, stage and (soft) pressure
+  limits, a QP solved exactly each tick (``control.constrained``).
+- ``auto`` (default): ``offset_free`` wherever the host runs the loop, ``paper`` on the board
+  (uno32 in mode c).
+
+Every kind is built from the paper design of the run (``control.design.Design``: from the
+protocol's controller section or a gains.json), so that the model, horizon, weights and noise
+covariances mean the same thing for every kind.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Any
+
+from elps.acquisition.config import ControllerConfig, RigConfig
+from elps.acquisition.control.constrained import ConstrainedMPC, Limits
+from elps.acquisition.control.delay import DelayCompensatedMPC
+from elps.acquisition.control.mpc import MPCController
+from elps.acquisition.control.offset_free import OffsetFreeMPC, offset_free_from
+from elps.errors import InputError
+
+KINDS = ("paper", "offset_free", "constrained")
+
+
+def resolve_kind(cfg: ControllerConfig, board_mpc: bool) -> str:
+    """The kind a run uses: ``cfg.kind``, with 'auto' resolved; ``board_mpc`` is True when the
+    law runs on the original firmware (uno32, mode c), which runs only the paper's law."""
+    kind = cfg.kind
+    if kind == "auto":
+        return "paper" if board_mpc else "offset_free"
+    if board_mpc and kind != "paper":
+        raise InputError(
+            f"controller.kind: {kind!r}: the uno32 backend in mode c runs the paper's law "
+            "compiled into the board's firmware; use controller.kind: paper (or auto) there, "
+            "or run the host-side modes (--uno32-mode i|d) or the link backend"
+        )
+    return kind
+
+
+def limits(cfg: ControllerConfig, rig: RigConfig, loop_rate_hz: float, hardware: bool) -> Limits:
+    """The constrained MPC's limits from the protocol's controller and rig sections;
+    ``hardware``: the loop runs against a real clock (the time budget applies)."""
+    budget = cfg.qp_time_budget_s
+    if budget == "auto":
+        budget = 0.5 / loop_rate_hz if hardware else None
+    return Limits(
+        u_limit_V=cfg.u_limit_V,
+        du_limit_V=cfg.du_limit_V,
+        stage_limit_mm=cfg.stage_limit_mm,
+        servo_gain_mm_s_per_V=tuple(rig.servo_gain_mm_s_per_V),
+        pressure_limit_cmH2O=cfg.pressure_soft_limit_cmH2O,
+        time_budget_s=budget,
+    )
+
+
+def build_controller(
+    kind: str,
+    design: Any,
+    cfg: ControllerConfig,
+    command_delay_ticks: int = 0,
+    rig: RigConfig | None = None,
+    hardware: bool = False,
+) -> MPCController | DelayCompensatedMPC | OffsetFreeMPC | ConstrainedMPC:
+    """The per-tick controller of ``kind`` for the paper ``design`` (``Design``) and the
+    protocol's controller section, for inputs that take effect ``command_delay_ticks`` (0 or 1)
+    ticks late. ``rig`` (servo gains) and ``hardware`` (a real clock) matter to 'constrained'."""
+    if kind == "paper":
+        controller = MPCController(design.gains, design.L, cfg.u_limit_V)
+        return DelayCompensatedMPC(controller) if command_delay_ticks else controller
+    settings = {"disturbance": cfg.disturbance, "Qd": cfg.disturbance_Qn}
+    if kind == "offset_free":
+        return OffsetFreeMPC(offset_free_from(design, settings), cfg.u_limit_V, command_delay_ticks)
+    if kind == "constrained":
+        bounds = limits(cfg, rig or RigConfig(), 1.0 / design.model.Ts, hardware)
+        return ConstrainedMPC(offset_free_from(design, settings), bounds, command_delay_ticks)
+    raise InputError(f"controller.kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+
+
+def controller_metadata(kind: str, controller: Any) -> dict[str, Any]:
+    """What the run's metadata records of the controller beyond the paper gains."""
+    if kind == "offset_free":
+        return controller.design.to_dict()
+    if kind == "constrained":
+        return {**controller.design.to_dict(), "kind": kind, "limits": asdict(controller.limits)}
+    return {"kind": kind}
+
+
+__all__ = ["KINDS", "build_controller", "controller_metadata", "limits", "resolve_kind"]
