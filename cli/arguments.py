@@ -75,8 +75,11 @@ def wants_debug(argv: Sequence[str]) -> bool:
 def configure_logging(debug: bool = False) -> None:
     """Warnings and errors of every library on stderr; with ``debug`` (or ``ELPS_DEBUG``)
     the package's own DEBUG messages too."""
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if debug or _debug_env():
+    debugging = debug or _debug_env()
+    # The logger's name helps a developer; a user reads "WARNING: what happened".
+    fmt = "%(levelname)s %(name)s: %(message)s" if debugging else "%(levelname)s: %(message)s"
+    logging.basicConfig(level=logging.WARNING, format=fmt)
+    if debugging:
         logging.getLogger("elps").setLevel(logging.DEBUG)
 
 
