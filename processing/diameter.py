@@ -335,9 +335,10 @@ def detect_axis(frame: np.ndarray, sigma_px: float = 2.0) -> Axis:
 
     The vessel is the structure with a lumen: scan lines are laid along each direction in
     turn and the lumen found on each (step 2 of the method); the direction along which more
-    lines agree on the lumen's width (within 10 % of their median) is the vessel's. A
-    cannula's tie or a pin across the vessel is one dark band, with no lumen. When neither
-    direction has a clear majority (a closed vessel, no vessel), the gradient energy of the
+    lines agree on the lumen's width (within 10 % of their median) is the vessel's, if they
+    are at least half the lines and 3 more than along the other. A cannula's tie or a pin
+    across the vessel is one dark band, with no lumen. Otherwise (a closed vessel, thin
+    low-contrast walls whose lumen is found on few lines, no vessel), the gradient energy of the
     frame's two projections decides: a vertical vessel makes the column means vary strongly
     across x while the row means hardly vary (the projections' mean slopes removed, so a
     linear illumination gradient does not count); ``sigma_px`` is that derivative's scale.
@@ -353,7 +354,7 @@ def detect_axis(frame: np.ndarray, sigma_px: float = 2.0) -> Axis:
         with np.errstate(invalid="ignore"):
             agreeing[axis] = int((np.abs(width - typical) <= 0.1 * typical).sum())
     vertical, horizontal = agreeing["vertical"], agreeing["horizontal"]
-    if max(vertical, horizontal) >= _AXIS_LINES // 4 and abs(vertical - horizontal) >= 3:
+    if max(vertical, horizontal) >= _AXIS_LINES // 2 and abs(vertical - horizontal) >= 3:
         found: Axis = "vertical" if vertical > horizontal else "horizontal"
         log.debug("lines agreeing on a lumen: vertical %d, horizontal %d", vertical, horizontal)
         return found
@@ -652,36 +653,39 @@ def _lumen_walls(
     depth = np.where(depth >= band_fraction * depth.max(axis=-1, keepdims=True), depth, 0.0)
     k = min(_MAX_BANDS, smooth.shape[-1])
     pos = np.sort(np.argpartition(-depth, k - 1, axis=-1)[..., :k], axis=-1)
+    # The levels a band lies between, for scoring, from twice as far: a narrow gap of
+    # background between a suture and the wall is dimmer than the background beyond it.
+    far_before = _running_max(broad, 2 * reach, "before")
+    far_after = _running_max(broad, 2 * reach, "after")
     d, out_lo, out_hi, level = (
-        np.take_along_axis(a, pos, axis=-1) for a in (depth, before, after, smooth)
+        np.take_along_axis(a, pos, axis=-1) for a in (depth, far_before, far_after, smooth)
     )
     with np.errstate(invalid="ignore", divide="ignore"):
         # Low wall: outside is before it; high wall: outside is after it. A wall has the
         # background outside and the dimmer lumen inside.
         asym_lo = np.clip((out_lo - level) / (out_hi - level), 0, 2)
         asym_hi = np.clip((out_hi - level) / (out_lo - level), 0, 2)
-    # Every pair a < b of the k bands with no band inside nearly as deep as the shallower:
-    # inside's depth below the lumen's bright level by the two walls (a narrow gap of
-    # background beside a wall can be dimmer than that, so not below its own surroundings).
+    # Every pair a < b of the k bands with no band inside as deep as the shallower, scored by
+    # the walls' depths below the lumen between them.
+    deep_lo = out_hi - level  # as the low wall: its lumen is after it
+    deep_hi = out_lo - level
     score = np.zeros(d.shape[:-1] + (k, k))
-    band_level = np.where(d > 0, level, np.inf)
     for i in range(k - 1):
-        darkest = np.full(d.shape[:-1], np.inf, np.float32)
+        inside = np.zeros(d.shape[:-1])
         for j in range(i + 1, k):
-            shallower = np.minimum(d[..., i], d[..., j])
-            bright = np.maximum(out_hi[..., i], out_lo[..., j])
             ok = (
-                (shallower > 0)
-                & (bright - darkest < _LUMEN_CLEAR_FRACTION * shallower)
+                (np.minimum(d[..., i], d[..., j]) > 0)
+                & (inside < _LUMEN_CLEAR_FRACTION * np.minimum(d[..., i], d[..., j]))
                 & (pos[..., j] - pos[..., i] >= 0.5 * min_diameter_px / q)
             )
+            shallower = np.minimum(deep_lo[..., i], deep_hi[..., j])
             with np.errstate(invalid="ignore", divide="ignore"):
-                balance = shallower / np.maximum(d[..., i], d[..., j])
+                balance = shallower / np.maximum(deep_lo[..., i], deep_hi[..., j])
             # A lumen is wide: a bright stripe between two dark layers of one wall is not one.
             wide = np.minimum(1.0, (pos[..., j] - pos[..., i]) / (_LUMEN_WIDE_FRACTION * m))
             value = shallower * balance * asym_lo[..., i] * asym_hi[..., j] * wide
-            score[..., i, j] = np.where(ok, np.nan_to_num(value), 0.0)
-            darkest = np.minimum(darkest, band_level[..., j])
+            score[..., i, j] = np.where(ok & (shallower > 0), np.nan_to_num(value), 0.0)
+            inside = np.maximum(inside, d[..., j])
     flat = score.reshape(score.shape[:-2] + (k * k,))
     pick = np.argmax(flat, axis=-1)
     best_score = np.take_along_axis(flat, pick[..., None], axis=-1)[..., 0]
@@ -795,18 +799,27 @@ _MAX_COURSE_LINES = 12
 """Beyond this many lines, straight courses are proposed by pairs of every other line."""
 
 _MAX_TILT_SLOPE = np.tan(np.radians(20.0))
+
+_MAX_TAPER_SLOPE = np.tan(np.radians(2.0))
+"""Largest angle between the two walls' courses across the scan lines (step 2)."""
 """Steepest course of a wall across the scan lines that step 2 considers (the method holds
 to about 15 degrees)."""
 
 
-def _consensus(edge: np.ndarray, position: np.ndarray, tolerance_px: float) -> np.ndarray:
+def _consensus(
+    edge: np.ndarray,
+    position: np.ndarray,
+    tolerance_px: float,
+    near_slope: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One edge (n, L) per line, NaN = none, made one straight course along the axis.
 
     Every pair of lines proposes a straight course (the wall's tilt, a taper) no steeper than
-    ``_MAX_TILT_SLOPE``; the course that most lines lie within ``tolerance_px`` of is the
-    wall's: lines crossing a pin or a bubble lie elsewhere, and at a different place on each
-    line. A least-squares line through those lines' edges along ``position`` (L,) gives
-    every line's edge (n, L).
+    ``_MAX_TILT_SLOPE`` (and, given ``near_slope`` (n,), within ``_MAX_TAPER_SLOPE`` of it: the
+    other wall's); the course that most lines lie within ``tolerance_px`` of is the wall's:
+    lines crossing a pin or a bubble lie elsewhere, and at a different place on each line. A
+    least-squares line through those lines' edges along ``position`` (L,) gives every line's
+    edge. Returns (edges (n, L), lines on the course (n,), its slope (n,)).
     """
     i, j = np.triu_indices(edge.shape[1], k=1)
     if edge.shape[1] > _MAX_COURSE_LINES:
@@ -817,7 +830,10 @@ def _consensus(edge: np.ndarray, position: np.ndarray, tolerance_px: float) -> n
         slope = (edge[:, j] - edge[:, i]) / (position[j] - position[i])
         course = edge[:, i, None] + slope[..., None] * (position - position[i, None])
         near = np.abs(edge[:, None, :] - course) <= tolerance_px
-    near &= (np.abs(slope) <= _MAX_TILT_SLOPE)[..., None]
+        allowed = np.abs(slope) <= _MAX_TILT_SLOPE
+        if near_slope is not None:
+            allowed &= np.abs(slope - near_slope[:, None]) <= _MAX_TAPER_SLOPE
+    near &= allowed[..., None]
     best = np.argmax(near.sum(axis=-1), axis=-1)
     member = np.take_along_axis(near, best[:, None, None], axis=1)[:, 0].astype(np.float64)
     count = member.sum(axis=1, keepdims=True)
@@ -827,8 +843,8 @@ def _consensus(edge: np.ndarray, position: np.ndarray, tolerance_px: float) -> n
         y = position - centre
         sxx = (member * y**2).sum(axis=1, keepdims=True)
         mean = (member * values).sum(axis=1, keepdims=True) / count
-        fit = (member * y * (values - mean)).sum(axis=1, keepdims=True) / sxx
-    return mean + np.where(sxx > 0, fit, 0.0) * y
+        fit = np.where(sxx > 0, (member * y * (values - mean)).sum(axis=1, keepdims=True) / sxx, 0)
+    return mean + fit * y, count[:, 0], fit[:, 0]
 
 
 def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> LineEdges:
@@ -853,8 +869,16 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
             np.where(no_lumen, rise, wall_high),
         )
     tolerance = s.coarse_tolerance_fraction * width
-    coarse_low = _consensus(wall_low, line_pos, tolerance)
-    coarse_high = _consensus(wall_high, line_pos, tolerance)
+    coarse_low, count_low, slope_low = _consensus(wall_low, line_pos, tolerance)
+    coarse_high, count_high, slope_high = _consensus(wall_high, line_pos, tolerance)
+    # The two walls of a vessel are nearly parallel: the wall fewer lines agree on is sought
+    # again among courses parallel to the other's within _MAX_TAPER_SLOPE.
+    low_again, low_found, _ = _consensus(wall_low, line_pos, tolerance, slope_high)
+    high_again, high_found, _ = _consensus(wall_high, line_pos, tolerance, slope_low)
+    again_low = ((count_low < count_high) & (low_found >= 2))[:, None]
+    again_high = ((count_high < count_low) & (high_found >= 2))[:, None]
+    coarse_low = np.where(again_low, low_again, coarse_low)
+    coarse_high = np.where(again_high, high_again, coarse_high)
     reach = np.maximum(s.search_fraction * (coarse_high - coarse_low), s.min_search_px)
     centre = np.clip(np.round(0.5 * (coarse_low + coarse_high)), 0, width - 1)
     low_window = (np.floor(coarse_low - reach), np.minimum(np.ceil(coarse_low + reach), centre))
