@@ -6,9 +6,11 @@ the distance from the steady-state targets) plus rho s^2 / 2 + w s, and the cons
 
 - input bounds  -u_limit_V <= U <= u_limit_V (the DAC's +-10 V), hard;
 - optional rate bounds |u_i - u_(i-1)| <= du_limit_V per tick (u_-1: the last command), hard;
-- the stages inside ``stage_limit_mm`` over the horizon, hard: stage j at step i is
-  x_j + Ts k_j sum_(l < i) v_j,l, with v_j the voltage on drive j (u1 and u2 swapped while the
-  valve is on, which ``observe_stages`` tells) and k_j the servo gain (mm/s per V);
+- the stages inside ``stage_limit_mm`` over the horizon, hard: stage j after step i is
+  x_j + Ts k_j sum_(l <= i) v_j,l, with v_j the voltage on drive j (u1 and u2 swapped while
+  the valve is on, which ``observe_stages`` tells) and k_j the servo gain (mm/s per V). A stage
+  already beyond the limit may stay where it is but not go further, so that 0 V stays
+  feasible (without a rate bound, the problem is then always feasible);
 - the predicted P1 = Pavg + dP/2 and P2 = Pavg - dP/2 within +-``pressure_limit_cmH2O``, soft:
   each may exceed the bound by s, so the problem stays feasible whatever the state.
 
@@ -100,6 +102,7 @@ class ConstrainedQP:
     Bv: np.ndarray
     Bs: np.ndarray
     n_U: int
+    holds_zero: np.ndarray
 
     def bounds(
         self, xa: np.ndarray, u_prev: np.ndarray, v_flight: np.ndarray, x_stage_mm: np.ndarray
@@ -112,6 +115,9 @@ class ConstrainedQP:
         rows = slice(n_z, None)
         lower[rows] = np.where(lower[rows] <= -INF, -INF, lower[rows] + shift)
         upper[rows] = np.where(upper[rows] >= INF, INF, upper[rows] + shift)
+        # rows that must admit A z = 0 (a stage past its limit may stop there)
+        lower[rows] = np.where(self.holds_zero, np.minimum(lower[rows], 0.0), lower[rows])
+        upper[rows] = np.where(self.holds_zero, np.maximum(upper[rows], 0.0), upper[rows])
         return lower, upper
 
     def linear_cost(self, Yd: np.ndarray, xa: np.ndarray) -> np.ndarray:
@@ -149,10 +155,12 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
     # each block of rows: (A valve off, A valve on) and (lower0, upper0, Bx, Bu, Bv, Bs)
     blocks_A: list[tuple[np.ndarray, np.ndarray]] = []
     blocks_b: list[tuple[np.ndarray, ...]] = []
+    holds: list[np.ndarray] = []
 
-    def add(A_off, A_on, lo, hi, Bx=None, Bu=None, Bv=None, Bs=None):
+    def add(A_off, A_on, lo, hi, Bx=None, Bu=None, Bv=None, Bs=None, holds_zero=False):
         k = A_off.shape[0]
         blocks_A.append((A_off, A_on))
+        holds.append(np.full(k, holds_zero))
         zeros = {"Bx": n + nd, "Bu": m, "Bv": m, "Bs": 2}
         given = {"Bx": Bx, "Bu": Bu, "Bv": Bv, "Bs": Bs}
         blocks_b.append(
@@ -181,7 +189,7 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
         lim = np.full(2 * Hp, limits.stage_limit_mm)
         Bs = -np.kron(np.ones((Hp, 1)), np.eye(2))
         Bv = -np.kron(np.ones((Hp, 1)), Ts * np.diag(k_gain))
-        add(A_pair[0], A_pair[1], -lim, lim, Bv=Bv, Bs=Bs)
+        add(A_pair[0], A_pair[1], -lim, lim, Bv=Bv, Bs=Bs, holds_zero=True)
     if limits.pressure_limit_cmH2O is not None:
         # P1, P2 of each predicted step: M [dP; Pavg], M = [[1/2, 1], [-1/2, 1]]
         M = np.kron(np.eye(Hp), np.array([[0.5, 1.0], [-0.5, 1.0]]))
@@ -213,6 +221,7 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
         Bv=Bv,
         Bs=Bs,
         n_U=n_U,
+        holds_zero=np.concatenate(holds) if holds else np.zeros(0, bool),
     )
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from conftest import small_protocol
 
+import elps
 from elps.acquisition.control.constrained import ConstrainedMPC, Limits, build_qp
 from elps.acquisition.control.model import StateSpaceModel, load_model, reference_model_path
 from elps.acquisition.control.mpc import AUTHORS_KALMAN_QN, AUTHORS_KALMAN_RN, authors_weights
@@ -120,13 +121,28 @@ def test_the_soft_pressure_limit_keeps_the_problem_feasible(loop_model):
     assert ctrl.last_solve[2] > 0 and np.all(np.isfinite(u))
 
 
-def test_an_infeasible_problem_raises_a_rig_fault_with_the_reason(loop_model):
-    """A stage already 6 mm beyond its limit cannot be brought back inside in one tick."""
+def test_a_stage_past_its_limit_may_stop_but_not_go_further(loop_model):
+    """Stage 1 at 35 mm, limit 29: the problem stays feasible; the drive that feeds stage 1
+    may pull it back or hold it, never push it further out."""
     ctrl = ConstrainedMPC(offset_free_design(loop_model), Limits(pressure_limit_cmH2O=None))
     ctrl.initialize(np.zeros(2))
     ctrl.observe_stages(35.0, 0.0, False)
+    u = ctrl.step(np.zeros(2), np.tile([20.0, 10.0], (5, 1)))
+    assert ctrl.last_solve[2] > 0 and u[0] <= 1e-9
+
+
+def test_an_infeasible_problem_raises_a_rig_fault_with_the_reason(loop_model):
+    """A stage rushing at its limit under a rate bound cannot stop in time: 1 V (0.125 mm per
+    tick) at 0.01 mm from the limit, and the drive may drop by only 0.05 V a tick."""
+    limits = Limits(du_limit_V=0.05, pressure_limit_cmH2O=None)
+    ctrl = ConstrainedMPC(offset_free_design(loop_model), limits)
+    ctrl.initialize(np.zeros(2))
+    for _ in range(20):  # ramp u1 up to 1 V at the rate bound
+        u = ctrl.step(np.zeros(2), np.tile([20.0, 0.0], (5, 1)))
+    assert u[0] == pytest.approx(1.0, abs=1e-6)
+    ctrl.observe_stages(28.99, 0.0, False)
     with pytest.raises(RigFault, match="controller: the QP solver failed"):
-        ctrl.step(np.zeros(2), np.zeros((5, 2)))
+        ctrl.step(np.zeros(2), np.tile([20.0, 0.0], (5, 1)))
 
 
 @pytest.mark.parametrize(
@@ -163,3 +179,28 @@ def test_a_solve_over_its_time_budget_stops_the_run_safely(write_protocol, tmp_p
     assert "over its time budget of 0 us" in run.outcome.reason
     kinds = [json.loads(line)["kind"] for line in (run.run_dir / "events.jsonl").open()]
     assert "fault" in kinds and kinds[-1] == "safe_state"
+
+
+def test_on_the_sim_the_stages_stop_at_their_limit(write_protocol, tmp_path):
+    """dP 3 cmH2O for 15 s with the valve rule off (toggle at 100 mm): the flow drives stage 1
+    about 1.8 mm/s outwards. Offset-free, it passes 20 mm; constrained with stage_limit_mm 10
+    it stops there (the flow then stops too) and the run still completes. The command delay
+    of the link backends is applied, so the stage prediction must count the command in flight."""
+    stage = {"name": "flow", "duration_s": 15, "dP": 3, "Pavg": 3}
+    x_max = {}
+    for kind in ("offset_free", "constrained"):
+        controller = {"kind": kind, "stage_limit_mm": 10.0}
+        data = small_protocol(stage, controller=controller, rig={"valve_toggle_mm": 100.0})
+        run = acquire(
+            write_protocol(data, f"{kind}.yaml"),
+            tmp_path / kind,
+            command_delay_ticks=1,
+            progress=False,
+        )
+        assert run.outcome.status == "completed"
+        ds = elps.open_run(run.run_dir)
+        assert ds.valve.values.max() == 0
+        x_max[kind] = float(np.abs(np.column_stack([ds.x1.values, ds.x2.values])).max())
+    assert x_max["offset_free"] > 20.0
+    # within 10 um: the stage model leaves out the servo lag (0.8 ms) and the encoder's 0.5 um
+    assert 9.5 < x_max["constrained"] <= 10.01
