@@ -7,11 +7,19 @@ settings: Hp = 5, their ramped Q_i and identity R_i (read from the model JSON's
 ``mpc_design_used_by_authors`` when present, else from the reference model's) and their noise
 covariances Qn = 1e-2 I2, Rn = 1e-3 diag(0.1413, 0.1413).
 
+Every design has a ``kind`` (``control.kinds``): ``paper`` (those gains as they are),
+``offset_free`` (the same model, horizon, weights and noise on a disturbance-augmented model,
+``control.offset_free``, with its ``disturbance`` model and random-walk covariance
+``disturbance_Qn``) or ``constrained`` (offset-free under the protocol's limits, a QP each tick,
+``control.constrained``). The paper gains are the base of every kind.
+
 A design is stored as ``gains.json`` (``save_gains`` / ``load_gains``; a protocol runs with it
-through ``controller.gains``) and as the original firmware's C header
-(``control.c_header``). ``preview`` runs the designed controller on a protocol in the
-simulator through ``elps.acquisition.session.acquire`` (``preview_protocol`` checks that
-protocol beforehand) and ``preview_figure`` plots that run.
+through ``controller.gains``), as the original firmware's C header (``control.c_header``: the
+paper law, which is what the board runs) and, for ``offset_free``, as the offset-free law's C
+header and one tick in C (``write_offset_free_c``, ``control.offset_free_c``). ``preview``
+runs the design's kind on a protocol in the simulator through
+``elps.acquisition.session.acquire`` (``preview_protocol`` checks that protocol beforehand) and
+``preview_figure`` plots that run.
 
 gains.json layout (JSON object; matrices as lists of rows)::
 
@@ -23,6 +31,9 @@ gains.json layout (JSON object; matrices as lists of rows)::
     L (n, p)        observer gain, Eq. 8
     Q (Hp p, Hp p), R (Hp m, Hp m)   weights of Eq. 4
     kalman_Qn (m, m), kalman_Rn (p, p)   noise covariances behind L (cmH2O^2 for Rn)
+    kind            "paper", "offset_free" or "constrained" (absent in older files: paper)
+    disturbance, disturbance_Qn   offset_free and constrained: the disturbance model
+                    ("input" or "output") and its random-walk covariance per tick
 """
 
 from __future__ import annotations
@@ -40,6 +51,7 @@ import yaml
 
 import elps
 from elps.acquisition.control.c_header import FirmwareGains, write_header
+from elps.acquisition.control.kinds import KINDS
 from elps.acquisition.control.model import StateSpaceModel, model_to_dict
 from elps.acquisition.control.mpc import (
     AUTHORS_KALMAN_QN,
@@ -51,6 +63,13 @@ from elps.acquisition.control.mpc import (
     kalman_predictor_gain,
     prediction_matrices,
 )
+from elps.acquisition.control.offset_free import (
+    DEFAULT_DISTURBANCE_QN,
+    DISTURBANCE_MODELS,
+    OffsetFreeDesign,
+    offset_free_from,
+)
+from elps.acquisition.control.offset_free_c import write_c_reference
 from elps.acquisition.protocol import (
     Protocol,
     load_protocol,
@@ -80,12 +99,18 @@ class Design:
     L : (n, p) Kalman predictor gain.
     Qn : (m, m) process-noise covariance (noise entering through H) behind L.
     Rn : (p, p) measurement-noise covariance behind L, cmH2O^2.
+    kind : the control law a run of this design uses: "paper", "offset_free", "constrained".
+    disturbance, disturbance_Qn : offset_free and constrained: the disturbance model ("input"
+        or "output") and its random-walk covariance per tick (V^2 resp. cmH2O^2).
     """
 
     gains: MPCGains
     L: np.ndarray
     Qn: np.ndarray
     Rn: np.ndarray
+    kind: str = "paper"
+    disturbance: str = "input"
+    disturbance_Qn: float = DEFAULT_DISTURBANCE_QN
 
     @property
     def model(self) -> StateSpaceModel:
@@ -109,6 +134,11 @@ class Design:
     def firmware(self) -> FirmwareGains:
         """The matrices the original firmware compiles in (G, H, C, L, Kca, K1)."""
         return FirmwareGains.from_design(self.gains, self.L)
+
+    def offset_free(self) -> OffsetFreeDesign:
+        """The offset-free law on these gains with this design's disturbance model (the law of
+        'offset_free', and the cost of 'constrained'); InputError if it cannot be designed."""
+        return offset_free_from(self, {"disturbance": self.disturbance, "Qd": self.disturbance_Qn})
 
 
 def _diagonals(name: str, value: Any, Hp: int, size: int) -> list[np.ndarray]:
@@ -163,12 +193,37 @@ def _covariance(name: str, value: Any, size: int) -> np.ndarray:
     return np.diag(a) if a.ndim == 1 else a
 
 
+def _kind_settings(kind: Any, disturbance: Any, disturbance_Qn: Any, source: str) -> None:
+    """Refuse a kind or disturbance setting that is not one (``source`` names where it came
+    from: 'kind' for an argument, '<file>: kind' for a gains file)."""
+    if kind not in KINDS:
+        raise InputError(f"{source}: expected one of {', '.join(KINDS)}, got {kind!r}")
+    where = source.removesuffix("kind")
+    if disturbance not in DISTURBANCE_MODELS:
+        raise InputError(
+            f"{where}disturbance: expected one of {', '.join(DISTURBANCE_MODELS)}, "
+            f"got {disturbance!r}"
+        )
+    if (
+        isinstance(disturbance_Qn, bool)
+        or not isinstance(disturbance_Qn, (int, float))
+        or not (np.isfinite(disturbance_Qn) and disturbance_Qn > 0)
+    ):
+        raise InputError(
+            f"{where}disturbance_Qn: expected a positive covariance per tick, got "
+            f"{disturbance_Qn!r}"
+        )
+
+
 def design(
     model: StateSpaceModel,
     rate_hz: float | None = None,
     Hp: int = 5,
     weights: Mapping[str, Any] | None = None,
     kalman: tuple[Any, Any] | None = None,
+    kind: str = "paper",
+    disturbance: str = "input",
+    disturbance_Qn: float = DEFAULT_DISTURBANCE_QN,
 ) -> Design:
     """Design the MPC and observer for ``model`` at the loop rate ``rate_hz``.
 
@@ -185,11 +240,17 @@ def design(
     kalman : (Qn, Rn) noise covariances for L, each a number q (q I), a diagonal or a full
         (m, m) resp. (p, p) matrix; either may be None for the authors' value.
         Per-sample covariances, used unchanged at ``rate_hz``.
+    kind : the control law (``control.kinds.KINDS``); for "offset_free" and "constrained" the
+        offset-free law is designed too, so that one that cannot be (a disturbance model
+        that is not detectable, a singular DC gain) is refused here with the reason.
+    disturbance, disturbance_Qn : the offset-free law's disturbance model and its random-walk
+        covariance per tick (``control.offset_free.design_offset_free``).
 
     Returns
     -------
     Design with the gains of ``design_mpc`` and L of ``kalman_predictor_gain``.
     """
+    _kind_settings(kind, disturbance, disturbance_Qn, "kind")
     if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
         raise InputError(f"rate_hz: expected a positive loop rate in Hz, got {rate_hz!r}")
     plant = model if rate_hz is None else model.resample(1.0 / float(rate_hz))
@@ -199,8 +260,21 @@ def design(
     Rn = AUTHORS_KALMAN_RN if Rn is None else _covariance("Rn", Rn, plant.p)
     gains = design_mpc(plant, Hp, Q, R)
     L = kalman_predictor_gain(plant, Qn, Rn)
-    log.info("designed Hp=%d gains at %.6g Hz for an n=%d model", Hp, 1 / plant.Ts, plant.n)
-    return Design(gains=gains, L=L, Qn=Qn, Rn=Rn)
+    result = Design(
+        gains=gains,
+        L=L,
+        Qn=Qn,
+        Rn=Rn,
+        kind=kind,
+        disturbance=disturbance,
+        disturbance_Qn=float(disturbance_Qn),
+    )
+    if kind != "paper":
+        result.offset_free()
+    log.info(
+        "designed %s Hp=%d gains at %.6g Hz for an n=%d model", kind, Hp, 1 / plant.Ts, plant.n
+    )
+    return result
 
 
 def read_weights(path: str | Path) -> tuple[dict[str, Any], tuple[Any, Any] | None]:
@@ -242,6 +316,12 @@ def gains_to_dict(design: Design) -> dict[str, Any]:
         "R": g.R.tolist(),
         "kalman_Qn": design.Qn.tolist(),
         "kalman_Rn": design.Rn.tolist(),
+        "kind": design.kind,
+        **(
+            {"disturbance": design.disturbance, "disturbance_Qn": design.disturbance_Qn}
+            if design.kind != "paper"
+            else {}
+        ),
     }
 
 
@@ -290,7 +370,8 @@ def load_gains(path: str | Path) -> Design:
     Refused with InputError: not a gains file, a rate that is not 1 / model Ts, a horizon that
     is not a positive integer, any matrix of the wrong shape for (n, m, p, Hp) or holding
     NaN/inf, Kca/Kcab that do not follow from the model (Eqs. 5-6), K1 not the first m rows
-    of K.
+    of K, a kind or disturbance setting that is not one, an offset-free law that cannot be
+    designed on the file's gains.
     """
     path = Path(path)
     source = str(path)
@@ -345,7 +426,25 @@ def load_gains(path: str | Path) -> Design:
         R=mats["R"],
         model=model,
     )
-    return Design(gains=gains, L=mats["L"], Qn=mats["kalman_Qn"], Rn=mats["kalman_Rn"])
+    kind = data.get("kind", "paper")
+    disturbance = data.get("disturbance", "input")
+    disturbance_Qn = data.get("disturbance_Qn", DEFAULT_DISTURBANCE_QN)
+    _kind_settings(kind, disturbance, disturbance_Qn, f"{source}: kind")
+    loaded = Design(
+        gains=gains,
+        L=mats["L"],
+        Qn=mats["kalman_Qn"],
+        Rn=mats["kalman_Rn"],
+        kind=kind,
+        disturbance=disturbance,
+        disturbance_Qn=float(disturbance_Qn),
+    )
+    if kind != "paper":
+        try:
+            loaded.offset_free()
+        except InputError as exc:
+            raise InputError(f"{source}: kind {kind}: {exc}") from None
+    return loaded
 
 
 def write_gains_header(design: Design, path: str | Path, source: str = "") -> Path:
@@ -360,6 +459,22 @@ def write_gains_header(design: Design, path: str | Path, source: str = "") -> Pa
         "G, H, C: Eq. 1; L: Eq. 8; Kca: Eq. 5; K1: first m rows of Eq. 7"
     )
     return write_header(path, design.firmware(), comment)
+
+
+def write_offset_free_c(
+    design: Design, folder: str | Path, source: str = "", u_limit_V: float = 10.0
+) -> tuple[Path, Path]:
+    """The offset-free law of ``design`` for a firmware: ``elps_offset_free.h`` (its gains) and
+    ``elps_offset_free.c`` (one tick) in ``folder`` (``control.offset_free_c``), the drives
+    clamped to +-``u_limit_V``; returns their paths. ``source`` as for
+    ``write_gains_header``."""
+    comment = (
+        f"ELPS offset-free MPC (elps-design, elps {elps.__version__})\n"
+        f"model: {source or 'in memory'}, n = {design.model.n}, loop rate "
+        f"{design.rate_hz:.6g} Hz, Hp = {design.Hp}, {design.disturbance} disturbance, "
+        f"Qd = {design.disturbance_Qn:g}"
+    )
+    return write_c_reference(design.offset_free(), folder, u_limit_V, comment)
 
 
 @dataclass(frozen=True)
@@ -380,7 +495,8 @@ def preview_protocol(
 ) -> Protocol:
     """The protocol a preview of ``design`` runs: ``protocol`` (a YAML file or the name of a
     shipped one, ``fig4_triad``) at the design's loop rate and horizon, without the camera,
-    its controller running ``gains_file`` (a path relative to the preview's protocol file).
+    its controller the design's kind (and disturbance model) running ``gains_file`` (a path
+    relative to the preview's protocol file).
 
     Checked as every protocol is (``ProtocolError`` for one that cannot run at that rate), so
     that ``elps-design`` can refuse before it writes anything. Returns the
@@ -391,10 +507,14 @@ def preview_protocol(
     config["loop_rate_hz"] = design.rate_hz
     config["controller"]["Hp"] = design.Hp
     config["controller"]["gains"] = gains_file
+    config["controller"]["kind"] = design.kind
+    if design.kind != "paper":
+        config["controller"]["disturbance"] = design.disturbance
+        config["controller"]["disturbance_Qn"] = design.disturbance_Qn
     config["camera"]["enabled"] = False
     return parse_protocol(
         yaml.safe_dump(config, sort_keys=False),
-        source=f"{path} (at the design's {design.rate_hz:g} Hz, Hp = {design.Hp})",
+        source=f"{path} (at the design's {design.rate_hz:g} Hz, Hp = {design.Hp}, {design.kind})",
         base_dir=path.parent,
     )
 
@@ -500,4 +620,5 @@ __all__ = [
     "relocate_preview",
     "save_gains",
     "write_gains_header",
+    "write_offset_free_c",
 ]

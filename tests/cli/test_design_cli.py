@@ -17,6 +17,8 @@ from elps.cli import design_main
 
 DEFAULT_OUT = Path("designs") / "elps_identified_model_300Hz"
 """Where ``elps-design reference`` writes: the reference model is a 300 Hz model."""
+OFFSET_FREE_FILES = ("gains.json", "elps_gains.h", "elps_offset_free.h", "elps_offset_free.c")
+"""What the default kind, offset_free, writes besides the preview."""
 
 
 @pytest.fixture
@@ -45,12 +47,11 @@ def test_a_second_run_refuses_before_writing_and_force_replaces(
     assert first.code == 0, first.err
     # stdout: the paths written (where they are now), then the preview's RMS errors
     printed = first.out.splitlines()
-    assert printed[:3] == [
-        str(DEFAULT_OUT / n) for n in ("gains.json", "elps_gains.h", "preview.png")
-    ]
-    assert printed[3].startswith("preview ") and str(DEFAULT_OUT / "preview_run") in printed[3]
+    assert printed[:5] == [str(DEFAULT_OUT / n) for n in (*OFFSET_FREE_FILES, "preview.png")]
+    assert printed[5].startswith("preview ") and str(DEFAULT_OUT / "preview_run") in printed[5]
+    assert "(offset_free)" in printed[5]
     # stderr: what each step does (the preview run with its bar)
-    assert "elps-design: preview of the design (Hp = 5, 300 Hz): test, 3 s" in first.err
+    assert "elps-design: preview of the offset_free design (Hp = 5, 300 Hz): test, 3 s" in first.err
     assert "acquire" in first.err and "elps-design: writing preview.png" in first.err
     before = snapshot(tmp_path)
 
@@ -66,7 +67,7 @@ def test_a_second_run_refuses_before_writing_and_force_replaces(
 
     again = run_main(design_main, ["reference", "--no-preview", "--force", "--quiet"], capsys)
     assert again.code == 0 and again.err == ""
-    assert sorted(p.name for p in DEFAULT_OUT.iterdir()) == ["elps_gains.h", "gains.json"]
+    assert sorted(p.name for p in DEFAULT_OUT.iterdir()) == sorted(OFFSET_FREE_FILES)
     gains = str(DEFAULT_OUT / "gains.json")
     assert (tmp_path / gains).stat().st_mtime_ns > before[gains][0]
     assert sorted(p.name for p in (tmp_path / "designs").iterdir()) == [DEFAULT_OUT.name]
@@ -128,6 +129,9 @@ def test_force_never_replaces_a_folder_that_is_not_a_design(tmp_path, capsys):
         (["--Hp", "0"], "argument --Hp: expected a positive integer"),
         (["--weights", "missing.yaml"], "argument --weights"),
         (["--out", "afile"], "argument --out"),
+        (["--kind", "pid"], "argument --kind: invalid choice: 'pid'"),
+        (["--disturbance", "state"], "argument --disturbance: invalid choice: 'state'"),
+        (["--disturbance-Qn", "0"], "argument --disturbance-Qn: expected a covariance per tick"),
     ],
 )
 def test_bad_arguments_are_one_line_and_write_nothing(tmp_path, monkeypatch, capsys, argv, said):
@@ -149,4 +153,55 @@ def test_ctrl_c_while_writing_leaves_nothing_behind(tmp_path, short_preview, mon
     before = snapshot(tmp_path)
     ran = run_main(design_main, ["reference", "--protocol", short_preview, "--quiet"], capsys)
     assert (ran.code, ran.out, ran.err) == (1, "", "elps-design: interrupted\n")
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    ("kind", "files"),
+    [
+        ("paper", ["elps_gains.h", "gains.json"]),
+        ("constrained", ["elps_gains.h", "gains.json"]),
+        ("offset_free", sorted(OFFSET_FREE_FILES)),
+    ],
+)
+def test_each_kind_writes_its_gains_and_previews_that_kind(
+    tmp_path, short_preview, capsys, kind, files
+):
+    out = tmp_path / "design"
+    ran = run_main(
+        design_main,
+        ["reference", "--kind", kind, "--out", str(out), "--protocol", short_preview],
+        capsys,
+    )
+    assert ran.code == 0, ran.err
+    written = sorted(p.name for p in out.iterdir() if p.is_file())
+    assert written == sorted([*files, "preview.png", "preview_run_protocol.yaml"])
+    assert load_gains(out / "gains.json").kind == kind
+    assert f"preview of the {kind} design" in ran.err
+    meta = json.loads((out / "preview_run" / "metadata.json").read_text())
+    assert meta["controller"]["kind"] == kind  # the preview ran the designed law
+    assert load_protocol(out / "preview_run_protocol.yaml").controller.kind == kind
+
+
+def test_the_command_kinds_are_the_control_laws():
+    from elps.acquisition.control.kinds import KINDS
+    from elps.cli.design import KINDS as COMMAND_KINDS
+
+    assert COMMAND_KINDS == KINDS
+
+
+def test_a_kind_that_cannot_be_designed_is_one_line_and_writes_nothing(
+    tmp_path, monkeypatch, capsys
+):
+    """An integrating plant with an output disturbance: refused with the reason."""
+    from elps.acquisition.control.model import StateSpaceModel, save_model
+
+    monkeypatch.chdir(tmp_path)
+    model = StateSpaceModel(
+        G=[[1.0, 0.0], [0.0, 0.5]], H=[[1.0, 1.0], [0.0, 1.0]], C=[[1.0, 0.0], [0.0, 1.0]], Ts=0.01
+    )
+    save_model(model, tmp_path / "m.json")
+    before = snapshot(tmp_path)
+    ran = run_main(design_main, ["m.json", "--disturbance", "output", "--no-preview"], capsys)
+    assert_refused(ran, "elps-design", "output: the augmented model is not detectable")
     assert snapshot(tmp_path) == before

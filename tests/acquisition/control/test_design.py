@@ -19,8 +19,13 @@ from elps.acquisition.control.design import (
     read_weights,
     save_gains,
     write_gains_header,
+    write_offset_free_c,
 )
-from elps.acquisition.control.model import load_model, reference_model_path
+from elps.acquisition.control.model import (
+    StateSpaceModel,
+    load_model,
+    reference_model_path,
+)
 from elps.acquisition.control.mpc import (
     AUTHORS_KALMAN_QN,
     AUTHORS_KALMAN_RN,
@@ -28,6 +33,7 @@ from elps.acquisition.control.mpc import (
     design_mpc,
     kalman_predictor_gain,
 )
+from elps.acquisition.control.offset_free_c import C_SOURCE, format_offset_free_header
 from elps.acquisition.session import acquire
 from elps.cli import design_main
 from elps.errors import InputError
@@ -202,17 +208,22 @@ def test_runs_refuse_gains_for_another_rate_or_horizon(reference, write_protocol
     assert not (tmp_path / "r").exists() and not (tmp_path / "h").exists()
 
 
-@pytest.mark.parametrize(("kind", "dP_rms_range"), [("auto", (0, 0.03)), ("paper", (0.05, 0.4))])
+@pytest.mark.parametrize(
+    ("kind", "dP_rms_range"),
+    [("offset_free", (0, 0.03)), ("constrained", (0, 0.03)), ("paper", (0.05, 0.4))],
+)
 def test_preview_tracks_a_step_on_the_simulator(
     reference, write_protocol, tmp_path, kind, dP_rms_range
 ):
-    """The preview runs the protocol's controller.kind: by default the offset-free law, which
-    removes the error the reference model's slow leak mode leaves under the paper's law (dP
-    about 0.2 cmH2O low, session.py)."""
-    gains = save_gains(design(reference, rate_hz=RATE_HZ), tmp_path / "gains.json")
-    protocol = write_protocol(small_protocol(controller={"kind": kind}), "p.yaml")
+    """The preview runs the design's kind, whatever the protocol's controller.kind says: the
+    offset-free laws remove the error the reference model's slow leak mode leaves under the
+    paper's law (dP about 0.2 cmH2O low, session.py)."""
+    gains = save_gains(design(reference, rate_hz=RATE_HZ, kind=kind), tmp_path / "gains.json")
+    protocol = write_protocol(small_protocol(controller={"kind": "paper"}), "p.yaml")
     result = preview(gains, protocol, tmp_path / "run")
     ds = elps.open_run(result.run_dir)
+    meta = json.loads((result.run_dir / "metadata.json").read_text())
+    assert meta["protocol"]["controller"]["kind"] == meta["controller"]["kind"] == kind
     assert ds.attrs["loop_rate_hz"] == RATE_HZ and "true_dP" in ds
     settled = ds.time.values >= 1.0
     err = (ds.true_dP - ds.dP_ref).values[settled]
@@ -233,6 +244,79 @@ def test_the_preview_runs_at_the_designs_rate_and_horizon(reference, write_proto
     assert "gains: gains.json" in (tmp_path / "run_protocol.yaml").read_text()
 
 
+def test_the_kind_and_its_disturbance_model_round_trip_through_gains_json(reference, tmp_path):
+    made = design(
+        reference, rate_hz=RATE_HZ, kind="constrained", disturbance="output", disturbance_Qn=2e-5
+    )
+    data = json.loads(save_gains(made, tmp_path / "gains.json").read_text())
+    assert (data["kind"], data["disturbance"], data["disturbance_Qn"]) == (
+        "constrained",
+        "output",
+        2e-5,
+    )
+    loaded = load_gains(tmp_path / "gains.json")
+    assert (loaded.kind, loaded.disturbance, loaded.disturbance_Qn) == (
+        "constrained",
+        "output",
+        2e-5,
+    )
+    np.testing.assert_array_equal(loaded.offset_free().Fx, made.offset_free().Fx)
+    # the preview's protocol runs that kind with that disturbance model
+    checked = preview_protocol("fig4_triad", loaded)
+    assert (checked.controller.kind, checked.controller.disturbance) == ("constrained", "output")
+    assert checked.controller.disturbance_Qn == 2e-5
+    # a file written before kinds existed is the paper law
+    del data["kind"], data["disturbance"], data["disturbance_Qn"]
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    assert load_gains(tmp_path / "old.json").kind == "paper"
+    assert "disturbance" not in json.loads(
+        save_gains(design(reference), tmp_path / "p.json").read_text()
+    )
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"kind": "pid"}, "edited.json: kind: expected one of paper, offset_free, constrained"),
+        ({"disturbance": "state"}, "edited.json: disturbance: expected one of input, output"),
+        ({"disturbance_Qn": -1}, "edited.json: disturbance_Qn: expected a positive covariance"),
+    ],
+)
+def test_bad_kind_settings_in_gains_files_are_refused(reference, tmp_path, changes, message):
+    path = save_gains(design(reference, kind="offset_free"), tmp_path / "gains.json")
+    with pytest.raises(InputError, match=message):
+        load_gains(_edit(path, tmp_path, **changes))
+
+
+def test_an_offset_free_kind_that_cannot_be_designed_is_refused_with_the_reason(tmp_path):
+    """An integrating plant cannot tell an output offset from a state at rest: refused at
+    design time, and in a gains file that claims it."""
+    integrating = StateSpaceModel(
+        G=np.diag([1.0, 0.5]), H=[[1.0, 1.0], [0.0, 1.0]], C=np.eye(2), Ts=1 / RATE_HZ
+    )
+    with pytest.raises(InputError, match="output: the augmented model is not detectable"):
+        design(integrating, kind="offset_free", disturbance="output")
+    paper = design(integrating)
+    assert paper.kind == "paper"  # the paper law needs no disturbance model
+    path = save_gains(paper, tmp_path / "gains.json")
+    edited = _edit(path, tmp_path, kind="offset_free", disturbance="output")
+    with pytest.raises(InputError, match="kind offset_free: disturbance: output: the augmented"):
+        load_gains(edited)
+    with pytest.raises(InputError, match="kind: expected one of"):
+        design(integrating, kind="pid")
+
+
+def test_the_offset_free_c_files_are_those_of_the_designs_law(reference, tmp_path):
+    made = design(reference, rate_hz=RATE_HZ, kind="offset_free")
+    header, source = write_offset_free_c(made, tmp_path, "model.json")
+    assert source.read_text() == C_SOURCE
+    text = header.read_text()
+    assert "model: model.json" in text and "input disturbance" in text
+    body = text[text.index("#ifndef ELPS_OFFSET_FREE_H") :]
+    expected = format_offset_free_header(made.offset_free(), 10.0)
+    assert body == expected[expected.index("#ifndef ELPS_OFFSET_FREE_H") :]
+
+
 def test_a_preview_protocol_is_refused_before_anything_is_written(loop_design, tmp_path):
     with pytest.raises(InputError, match="no sample protocol 'nonexist'"):
         preview_protocol("nonexist", loop_design)
@@ -249,10 +333,12 @@ def test_cli_writes_its_files(write_protocol, tmp_path, capsys):
     )
     assert code == 0
     printed = capsys.readouterr().out.splitlines()
-    for name in ("gains.json", "elps_gains.h", "preview.png"):
+    files = ("gains.json", "elps_gains.h", "elps_offset_free.h", "elps_offset_free.c")
+    for name in (*files, "preview.png"):
         assert (out / name).stat().st_size > 0
         assert str(out / name) in printed
     assert load_gains(out / "gains.json").rate_hz == RATE_HZ
+    assert load_gains(out / "gains.json").kind == "offset_free"  # the default kind
     assert parse_header((out / "elps_gains.h").read_text()).Hp == 5
     assert design_main([str(tmp_path / "missing.json"), "--out", str(out)]) == 2
     assert "missing.json" in capsys.readouterr().err
