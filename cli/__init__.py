@@ -27,12 +27,13 @@ from elps.cli.arguments import EXIT_BAD_INPUT
 from elps.cli.design import design_main
 from elps.cli.emulate import emulate_main
 from elps.cli.identify import identify_main
+from elps.cli.importer import import_main
 from elps.cli.process import process_main
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m elps.cli COMMAND ...``: the console scripts without their ``elps-`` prefix
-    (``acquire``, ``process``, ``emulate``, ``design``, ``identify``)."""
+    (``acquire``, ``process``, ``emulate``, ``design``, ``identify``, ``import``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = {
         "acquire": acquire_main,
@@ -40,6 +41,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "emulate": emulate_main,
         "design": design_main,
         "identify": identify_main,
+        "import": import_main,
     }
     if not argv or argv[0] not in commands:
         print(f"usage: python -m elps.cli {{{','.join(commands)}}} ...", file=sys.stderr)
@@ -47,4 +49,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return commands[argv[0]](argv[1:])
 
 
-__all__ = ["acquire_main", "design_main", "emulate_main", "identify_main", "main", "process_main"]
+__all__ = [
+    "acquire_main",
+    "design_main",
+    "emulate_main",
+    "identify_main",
+    "import_main",
+    "main",
+    "process_main",
+]

@@ -428,7 +428,10 @@ def window_table(
     q9 = eq9_flow(
         ticks["x1"], ticks["x2"], valve, win, hydraulics.plunger_area_mm2, valve_delay_ticks
     )
-    storage = storage_flow(ticks["p1"], ticks["p2"], t, win, hydraulics)
+    storage = np.full(len(win), np.nan)
+    # part of the flow estimate: none without syringes and pressures (an imported recording)
+    if np.isfinite(ticks[["p1", "p2", "x1", "x2"]].to_numpy()).all():
+        storage = storage_flow(ticks["p1"], ticks["p2"], t, win, hydraulics)
     out["Q_eq9"] = q9
     out["Q_storage"] = storage
     out["Q_mean"] = q9 - storage if compliance_correction else q9

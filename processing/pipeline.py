@@ -353,7 +353,7 @@ def _frames_table(
         if um_per_px is None:
             notes.append("no camera calibration in the metadata: diameters in pixels")
         tracked = track_video(
-            run.camera_dir,
+            run.video_source,
             um_per_px=um_per_px or 1.0,
             progress=steps.enabled,
             desc=steps.label("tracking diameter"),
@@ -472,18 +472,22 @@ def process_run(
             max_gap_s=max_frame_gap_s,
         )
         ticks["inner_diameter"], ticks["outer_diameter"] = aligned[:, 0], aligned[:, 1]
-    ticks["Q_inst"] = instantaneous_flow(
-        t_ticks,
-        ticks["x1"],
-        ticks["x2"],
-        ticks["valve"],
-        ticks["p1"],
-        ticks["p2"],
-        hydraulics,
-        smoothing_s=inst_smoothing_s,
-        compliance=compliance_correction,
-        valve_delay_ticks=valve_delay,
-    )
+    ticks["Q_inst"] = np.nan
+    if np.isfinite(ticks[["x1", "x2"]].to_numpy()).all():
+        ticks["Q_inst"] = instantaneous_flow(
+            t_ticks,
+            ticks["x1"],
+            ticks["x2"],
+            ticks["valve"],
+            ticks["p1"],
+            ticks["p2"],
+            hydraulics,
+            smoothing_s=inst_smoothing_s,
+            compliance=compliance_correction,
+            valve_delay_ticks=valve_delay,
+        )
+    else:  # an imported recording: no syringes, so no flow (nor shear stress)
+        notes.append("no flow or shear stress: the run has no syringe positions (x1, x2)")
     ticks["tau_w_inst"] = wall_shear_stress(
         ticks["Q_inst"], ticks["inner_diameter"], hydraulics.viscosity_Pa_s
     )

@@ -34,6 +34,7 @@ import pandas as pd
 
 from elps import video
 from elps.errors import InputError
+from elps.frames import CAMERA_STACK, frame_count
 from elps.rundir import FORMAT_VERSION, PACINGS, read_events, read_metadata, read_table
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,14 @@ CONTROL_REQUIRED = (
     "valve",
 )
 """Control-stream columns processing needs."""
+
+IMPORT_BACKEND = "import"
+"""``backend`` of a run written by ``elps-import`` (a recording from another rig): its control
+stream has the frames' times and, where a pressure log was given, the pressures; the columns
+it has no data for (positions, references, often pressures) are NaN, not missing."""
+
+IMPORT_FINITE = ("t_host_s", "t_device_s", "tick", "stage", "valve")
+"""Control-stream columns that must be finite in an imported run."""
 
 FRAMES_REQUIRED = ("frame_index", "t_camera_s", "t_host_s", "video_index")
 """camera/frames columns processing needs."""
@@ -113,6 +122,16 @@ class RunData:
         return dict(self.metadata.get("protocol") or {})
 
     @property
+    def video_source(self) -> Path | None:
+        """What the tracker reads: the camera folder's one multi-page TIFF
+        (:data:`elps.frames.CAMERA_STACK`, frames of more than 8 bits) when it has one, else
+        the folder of video segments; None without video."""
+        if self.camera_dir is None:
+            return None
+        stack = self.camera_dir / CAMERA_STACK
+        return stack if stack.is_file() else self.camera_dir
+
+    @property
     def um_per_px(self) -> float | None:
         """Camera calibration, µm per pixel (None without camera settings)."""
         camera = self.metadata.get("camera") or {}
@@ -154,7 +173,9 @@ def _optional_table(path: Path, notes: list[str]) -> tuple[pd.DataFrame, dict[st
         return None
 
 
-def _read_control(run_dir: Path, notes: list[str]) -> tuple[pd.DataFrame, dict[str, str]]:
+def _read_control(
+    run_dir: Path, notes: list[str], finite: tuple[str, ...] = CONTROL_REQUIRED
+) -> tuple[pd.DataFrame, dict[str, str]]:
     path = run_dir / "control"
     if not path.with_suffix(".json").exists():
         raise InputError(
@@ -163,7 +184,7 @@ def _read_control(run_dir: Path, notes: list[str]) -> tuple[pd.DataFrame, dict[s
         )
     control, units = read_table(path)
     _check_columns(control, CONTROL_REQUIRED, path.with_suffix(".json"))
-    control = _finite_rows(control, CONTROL_REQUIRED, path.with_suffix(".bin"), notes)
+    control = _finite_rows(control, finite, path.with_suffix(".bin"), notes)
     if len(control) < 2:
         raise InputError(
             f"{path.with_suffix('.bin')}: {len(control)} control record(s); expected at least 2"
@@ -187,7 +208,10 @@ def _read_camera(
     frames = frame_truth = None
     camera_dir = None
     n_video = 0
-    if camera.is_dir() and any(camera.glob("video_*.avi")):
+    if (camera / CAMERA_STACK).is_file():
+        camera_dir = camera
+        n_video = frame_count(camera / CAMERA_STACK)
+    elif camera.is_dir() and any(camera.glob("video_*.avi")):
         camera_dir = camera
         n_video = video.count_frames(camera)
     table = _optional_table(camera / "frames", notes)
@@ -254,7 +278,10 @@ def read_run(path: str | Path, *, drop_last_s: float = KILLED_DROP_S) -> RunData
             f"{run_dir / 'metadata.json'}: pacing {pacing!r}; expected one of {', '.join(PACINGS)}"
         )
     notes: list[str] = []
-    control, control_units = _read_control(run_dir, notes)
+    imported = meta.get("backend") == IMPORT_BACKEND
+    control, control_units = _read_control(
+        run_dir, notes, IMPORT_FINITE if imported else CONTROL_REQUIRED
+    )
     units = {"control": control_units}
     truth = None
     table = _optional_table(run_dir / "truth", notes)
