@@ -73,6 +73,12 @@ class VesselConfig(_Section):
     contraction_time_s: PositiveFloat = 0.8
     relaxation_time_s: PositiveFloat = 2.0
     variability: float = Field(0.1, ge=0, lt=0.5, description="relative spread across seeds")
+    conduction_velocity_mm_s: PositiveFloat | None = Field(
+        None, description="speed of the contraction wave along the vessel; None: all at once"
+    )
+    pacemaker_position: float | None = Field(
+        None, ge=0, le=1, description="wave origin, fraction of length from x = 0; None: seeded"
+    )
 
 
 class CameraConfig(_Section):

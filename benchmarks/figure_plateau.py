@@ -5,7 +5,7 @@ Four contractions on a level falling from 200 to 175 um, each relaxing to a plat
 noise 1.5 um at 30 fps (the in-vivo case of issue 13). Each contraction's own following
 plateau (shaded, from ``t_rest``) is its reference; ``t_end`` (the dot) is 90 % of the way
 back from ESD to it. The former reference, a 30-s running upper envelope (dashed), sits
-above the later plateaus, so two of the four never came within 10 % of it.
+above the later plateaus, so three of the four never came within 10 % of it.
 
     python benchmarks/figure_plateau.py [--out docs/img/metrics_plateau.png]
 """
@@ -50,7 +50,7 @@ def main() -> None:
     found = find_contractions(d, t)
     window = round(30.0 * FPS)
     envelope = uniform_filter1d(maximum_filter1d(d, window, mode="nearest"), window, mode="nearest")
-    fig, ax = plt.subplots(figsize=(9, 3.6), layout="constrained")
+    fig, ax = plt.subplots(figsize=(9, 4.0), layout="constrained")
     ax.plot(t, d, color="0.55", lw=0.7, label="diameter")
     ax.plot(t, envelope, "--", color="tab:red", lw=1, label="former reference: 30-s envelope")
     for k, row in found.iterrows():
@@ -62,11 +62,13 @@ def main() -> None:
         ax.plot(row["t_min"], row["ESD"], "v", color="k", ms=5, label="ESD" if k == 0 else None)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("inner diameter (µm)")
-    ax.set_title(
+    ax.set_ylim(d.min() - 25, d.max() + 5)
+    ax.text(
+        0.99, 0.03,
         f"{int(found['complete'].sum())} of {len(found)} complete against their own plateaus",
-        fontsize=10,
-    )
-    ax.legend(loc="lower left", fontsize=8, ncol=3)
+        transform=ax.transAxes, ha="right", fontsize=9,
+    )  # fmt: skip
+    ax.legend(loc="lower left", fontsize=8, ncol=3, frameon=False)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")

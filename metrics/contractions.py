@@ -2,6 +2,9 @@
 
 Method (docs/metrics.md describes it in full, with its measured accuracy):
 
+0. Active component. Given the pressures (``pavg_cmH2O``), the run's own passive
+   pressure-diameter relation (``elps.metrics.passive``) is fitted and its displacement
+   subtracted: the diameter changes the pressures explain are not contractions.
 1. Uniform grid. Finite samples are interpolated linearly onto a grid at the median sampling
    interval (uneven sampling and single dropped frames are bridged); gaps of untracked frames
    (NaN) longer than ``max_gap_s`` split the trace into segments, each analysed on its own,
@@ -14,7 +17,9 @@ Method (docs/metrics.md describes it in full, with its measured accuracy):
    median diameter). Prominence is measured from the nearest higher ground on either side,
    so slow baseline drift does not matter, and a second contraction that starts during the
    relaxation of the first is a minimum of its own once the diameter has risen between them
-   by the threshold.
+   by the threshold. A minimum whose own fall from its onset (the amplitude) is below the
+   threshold, or whose end-systole lies in a segment's first half smoothing window, is not
+   a contraction (a slow swing around it, a start-up transient).
 4. End-systole (``t_min``, ESD): a least-squares fit, to the unsmoothed samples around the
    minimum, of two parabolas with a common vertex and different curvatures (systole is
    faster than relaxation).
@@ -39,6 +44,7 @@ Method (docs/metrics.md describes it in full, with its measured accuracy):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Sequence
@@ -48,6 +54,7 @@ import pandas as pd
 from scipy.signal import find_peaks, savgol_coeffs, savgol_filter
 
 from elps.errors import InputError
+from elps.metrics.passive import fit_passive, passive_displacement_um
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +109,12 @@ _FIT_FRACTION = 0.2
 
 _ONSET_FRACTION = 0.3
 """Onset and end fits reach this fraction of the depth into the contraction / relaxation."""
+
+NO_PRESSURE_NOTE = (
+    "contractions detected on the diameter alone (no pressures given): diameter changes the "
+    "pressures explain (passive distension) are not separated from contractions"
+)
+"""``find_contractions``'s note when it was given no pressures."""
 
 _NL_PER_UM2_MM = 1e-3
 """nL in a cylinder of 1 um^2 cross-section and 1 mm length (1e-12 m^2 x 1e-3 m = 1e-15 m^3)."""
@@ -296,9 +309,22 @@ def _segment_contractions(
     flat_um: float,
     relaxed_fraction: float,
     length_mm: float | None,
+    minima: list[int] | None = None,
 ) -> list[dict]:
-    """Contractions of one gap-free segment: ``v`` the samples on the grid, ``s`` smoothed."""
-    minima = [int(m) for m in find_peaks(-s, prominence=threshold_um)[0]]
+    """Contractions of one gap-free segment: ``v`` the samples on the grid, ``s`` smoothed.
+
+    The candidates are the minima of prominence ``threshold_um``. One whose end-systole
+    falls in the first half smoothing window of the segment is not a contraction the trace
+    shows (a contraction is known by its fall, and of a minimum that early the trace shows
+    none: a start-up transient, the filter's edge). A candidate whose own fall from its
+    onset (the amplitude) stays below the threshold is not a contraction: its prominence
+    came from a slow swing of the baseline around it (a flow-mediated dilation, a drift
+    reversing), not from a phasic narrowing. Such candidates are dropped and the rest measured again
+    (their neighbours' relaxations and onsets depend on them): ``minima``, the candidates
+    left, given to the recursive call.
+    """
+    if minima is None:
+        minima = [int(m) for m in find_peaks(-s, prominence=threshold_um)[0]]
     ds = np.diff(s)
     last = s.size - 1
     systoles = []
@@ -376,6 +402,17 @@ def _segment_contractions(
     for k in interrupted:  # a relaxation cut short ends where the next contraction starts
         rows[k]["t_end"] = rows[k + 1]["t_start"]
         rows[k]["relaxation_time"] = rows[k]["t_end"] - rows[k]["t_min"]
+    early = t0 + dt * (window // 2)
+    kept = [
+        m
+        for m, row in zip(minima, rows, strict=True)
+        if not (row["amplitude"] < threshold_um or row["t_min"] < early)
+    ]
+    if len(kept) < len(minima):
+        return _segment_contractions(
+            v, s, t0, dt, threshold_um, window, plateau, flat_um, relaxed_fraction, length_mm,
+            kept,
+        )  # fmt: skip
     return rows
 
 
@@ -391,6 +428,38 @@ def noise_sigma_um(residual_um: np.ndarray, window: int, polyorder: int) -> floa
     return float(_MAD_TO_SIGMA * mad / math.sqrt(1 - h0))
 
 
+def _smoothed(
+    d: np.ndarray, t: np.ndarray, max_gap_s: float, smoothing_s: float, polyorder: int
+) -> tuple[float, int, list[tuple[float, np.ndarray, np.ndarray]]]:
+    """(grid step s, smoothing window samples, [(t0, values, smoothed), ...]) of the
+    gap-free segments longer than the window."""
+    dt, segments = _segments(d, t, max_gap_s)
+    window = _window(smoothing_s, dt, polyorder)
+    smoothed = [
+        (t0, v, savgol_filter(v, window, polyorder)) for t0, v in segments if v.size > window
+    ]
+    if not smoothed:
+        raise InputError(
+            f"diameter_um: no gap-free stretch longer than smoothing_s = {smoothing_s} s"
+        )
+    return dt, window, smoothed
+
+
+def _add_passive(
+    table: pd.DataFrame, t: np.ndarray, displacement: np.ndarray, length_mm: float | None
+) -> None:
+    """Refer each contraction of the active component to its onset's pressure (in place)."""
+    ok = np.isfinite(displacement)
+    at = table["t_start"].where(np.isfinite(table["t_start"]), table["t_min"]).to_numpy()
+    shift = np.interp(at, t[ok], displacement[ok])
+    table["EDD"] += shift
+    table["ESD"] += shift
+    edd, esd = table["EDD"], table["ESD"]
+    table["EF"] = (edd**2 - esd**2) / edd**2
+    if length_mm is not None:
+        table["stroke_volume"] = math.pi / 4 * (edd**2 - esd**2) * length_mm * _NL_PER_UM2_MM
+
+
 def find_contractions(
     diameter_um: Sequence[float] | np.ndarray,
     time_s: Sequence[float] | np.ndarray,
@@ -402,6 +471,8 @@ def find_contractions(
     plateau_s: float = 1.0,
     relaxed_fraction: float = 0.1,
     max_gap_s: float = 0.5,
+    pavg_cmH2O: Sequence[float] | np.ndarray | None = None,
+    dP_cmH2O: Sequence[float] | np.ndarray | None = None,
 ) -> pd.DataFrame:
     """Detect phasic contractions in a diameter trace and measure each one.
 
@@ -420,6 +491,15 @@ def find_contractions(
     relaxed_fraction : relaxation ends when the diameter is back within this fraction of
         the depth (plateau - ESD) below the plateau.
     max_gap_s : untracked gaps longer than this split the trace, s.
+    pavg_cmH2O, dP_cmH2O : (N,) transmural pressure and pressure gradient at the sample
+        times, cmH2O (NaN where unknown: those samples count as untracked). With them, the
+        diameter changes the run's own passive pressure-diameter relation explains
+        (``elps.metrics.passive.fit_passive``) are not contractions: detection runs on the
+        active component, diameter minus passive displacement. EDD and ESD are then the
+        active component's plus the passive displacement at the onset (at the minimum when
+        the onset was not seen): the measured diameter at the onset, and what the vessel
+        would have narrowed to at that pressure. Without them, every diameter minimum above
+        the threshold counts (passive distension is not separated).
 
     Returns
     -------
@@ -433,7 +513,8 @@ def find_contractions(
     complete (bool: a plateau before the next onset, and the onset seen).
     Quantities that depend on an extremum the trace did not show (onset before the trace
     start or a gap, relaxation past its end) are NaN. ``.attrs`` also hold
-    ``noise_sigma_um`` and ``threshold_um``.
+    ``noise_sigma_um``, ``threshold_um``, ``passive`` (the ``PassiveFit`` as a dict, None
+    without pressures) and ``note`` (a sentence saying which of the two it was).
     """
     d, t = _as_trace(diameter_um, time_s)
     smoothing_s = _positive("smoothing_s", smoothing_s)
@@ -446,16 +527,10 @@ def find_contractions(
         min_amplitude_um = _positive("min_amplitude_um", min_amplitude_um)
     if not 0 < relaxed_fraction < 1:
         raise InputError(f"relaxed_fraction: expected a number in (0, 1), got {relaxed_fraction}")
+    if pavg_cmH2O is None and dP_cmH2O is not None:
+        raise InputError("dP_cmH2O: given without pavg_cmH2O (give both, or Pavg alone)")
     polyorder = 2
-    dt, segments = _segments(d, t, max_gap_s)
-    window = _window(smoothing_s, dt, polyorder)
-    smoothed = [
-        (t0, v, savgol_filter(v, window, polyorder)) for t0, v in segments if v.size > window
-    ]
-    if not smoothed:
-        raise InputError(
-            f"diameter_um: no gap-free stretch longer than smoothing_s = {smoothing_s} s"
-        )
+    dt, window, smoothed = _smoothed(d, t, max_gap_s, smoothing_s, polyorder)
     residual = np.concatenate([v - s for _, v, s in smoothed])
     sigma = noise_sigma_um(residual, window, polyorder)
     threshold = (
@@ -463,6 +538,18 @@ def find_contractions(
         if min_amplitude_um is not None
         else max(noise_factor * sigma, _MIN_PROMINENCE_FRACTION * float(np.nanmedian(d)))
     )
+    passive, displacement = None, None
+    note = NO_PRESSURE_NOTE
+    if pavg_cmH2O is not None:
+        excursion = max(3 * sigma, threshold / 2)
+        passive = fit_passive(d, t, pavg_cmH2O, dP_cmH2O, excursion_um=excursion)
+        note = passive.note
+        if passive.applied:
+            displacement = passive_displacement_um(passive, pavg_cmH2O, dP_cmH2O)
+            d = d - displacement
+            if np.count_nonzero(np.isfinite(d)) < 3:
+                raise InputError("pavg_cmH2O: expected finite pressures at tracked samples")
+            dt, window, smoothed = _smoothed(d, t, max_gap_s, smoothing_s, polyorder)
     plateau = max(window, round(plateau_s / dt))
     # the smoothed trace's difference over a plateau carries 2 h0 of the noise variance
     flat_um = 4 * sigma * math.sqrt(2 * savgol_coeffs(window, polyorder)[window // 2])
@@ -477,7 +564,15 @@ def find_contractions(
     table = pd.DataFrame(rows, columns=list(COLUMNS)).astype(
         {c: bool if u == "bool" else float for c, u in COLUMNS.items()}
     )
-    table.attrs.update(units=dict(COLUMNS), noise_sigma_um=sigma, threshold_um=threshold)
+    if displacement is not None and len(table):
+        _add_passive(table, t, displacement, length_mm)
+    table.attrs.update(
+        units=dict(COLUMNS),
+        noise_sigma_um=sigma,
+        threshold_um=threshold,
+        passive=dataclasses.asdict(passive) if passive is not None else None,
+        note=note,
+    )
     log.debug(
         "%d contractions (noise sigma %.2f um, threshold %.2f um)", len(table), sigma, threshold
     )
@@ -588,12 +683,13 @@ def summarize_stages(
     *,
     passive_stage: str | None = None,
     passive_diameter_um: float | None = None,
-    **detection: float | None,
+    **detection: object,
 ) -> pd.DataFrame:
     """A Table 2-style summary: one row per protocol stage, columns ``SUMMARY_UNITS``.
 
     Contractions are detected once over the whole trace (``find_contractions`` with the
-    ``detection`` keywords, e.g. ``length_mm``), then each belongs to the stage of its onset
+    ``detection`` keywords, e.g. ``length_mm``, or ``pavg_cmH2O`` at the sample times to
+    separate passive distension), then each belongs to the stage of its onset
     (of its minimum when the onset was not seen). A stage lasts from its first sample to its
     last plus one median sampling interval.
 

@@ -157,9 +157,23 @@ def stage_metrics(processed: ProcessedRun, names: list[str]) -> tuple[pd.DataFra
     if t.size < 2 or np.isfinite(d).sum() < 2:
         return pd.DataFrame(), pd.DataFrame(columns=["t_start", "t_min", "t_end", "complete"])
     length_mm = (processed.attrs.get("hydraulics") or {}).get("vessel_length_mm")
-    metrics = summarize_stages(d, t, stage, names, length_mm=length_mm)
-    contractions = find_contractions(d, t, length_mm=length_mm)
+    ticks = processed.ticks
+    # with Pavg, diameter changes the run's passive pressure-diameter relation explains are
+    # not contractions (elps.metrics.passive); the contractions' note says which applied
+    pavg = (
+        np.interp(t, ticks["t_s"].to_numpy(float), ticks["Pavg"].to_numpy(float))
+        if "Pavg" in ticks and ticks["Pavg"].notna().all()
+        else None
+    )
+    metrics = summarize_stages(d, t, stage, names, length_mm=length_mm, pavg_cmH2O=pavg)
+    contractions = find_contractions(d, t, length_mm=length_mm, pavg_cmH2O=pavg)
     return metrics, contractions
+
+
+def _note(contractions: pd.DataFrame) -> list[str]:
+    """The contraction detection's note (passive relation removed or not), as a sentence."""
+    note = contractions.attrs.get("note")
+    return [f"Contractions: {note}."] if note else []
 
 
 def _fmt(value: Any) -> str:
@@ -427,7 +441,7 @@ def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunR
         summary=run_summary(processed, metadata, names),
         configuration=_configuration(metadata),
         warnings=tuple(map(symbols, quality_warnings(processed, metadata, events, tracking))),
-        notes=tuple(map(symbols, processed.attrs.get("notes") or ())),
+        notes=tuple(map(symbols, [*(processed.attrs.get("notes") or ()), *_note(contractions)])),
         tracking=tracking,
         metrics=metrics,
         contractions=contractions,

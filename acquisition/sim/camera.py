@@ -109,8 +109,9 @@ def _ramp(y: np.ndarray, edge: float, sigma_px: float) -> np.ndarray:
 
 
 def _coverage(pixel_edges: np.ndarray, low: float, high: float, sigma_px: float) -> np.ndarray:
-    """Mean over each pixel of the indicator of [low, high] blurred by a Gaussian PSF."""
-    return np.diff(_ramp(pixel_edges, low, sigma_px) - _ramp(pixel_edges, high, sigma_px))
+    """Mean over each pixel of the indicator of [low, high] blurred by a Gaussian PSF (pixel
+    edges along the first axis; ``low`` and ``high`` may be rows of values, one per column)."""
+    return np.diff(_ramp(pixel_edges, low, sigma_px) - _ramp(pixel_edges, high, sigma_px), axis=0)
 
 
 @dataclass(frozen=True)
@@ -138,9 +139,16 @@ def _static(n_across: int, n_along: int, gradient: float, noise_sigma: float) ->
     return _Static(*arrays)
 
 
+def axial_positions_mm(config: CameraConfig, length_mm: float) -> np.ndarray:
+    """Axial position (mm from the vessel's x = 0 end) of each pixel column along the axis,
+    the field of view centred on the vessel's middle: where a travelling wave is sampled."""
+    n_along = config.width_px if config.vessel_axis == "horizontal" else config.height_px
+    return length_mm / 2 + (np.arange(n_along) + 0.5 - n_along / 2) * config.um_per_px * 1e-3
+
+
 def render_frame(
-    outer_diameter_um: float,
-    inner_diameter_um: float,
+    outer_diameter_um: float | np.ndarray,
+    inner_diameter_um: float | np.ndarray,
     *,
     config: CameraConfig,
     rng: np.random.Generator,
@@ -149,55 +157,66 @@ def render_frame(
 ) -> np.ndarray:
     """Bright-field image of the cannulated vessel, ``(height_px, width_px)`` uint8.
 
-    Parameters are the true outer and inner diameters (µm; ``0 <= inner <= outer``), the
-    camera configuration, a generator for the per-frame noise, the time ``t_s`` (s) that sets
-    the slow drift of the centreline, and a fixed transverse offset of the centreline (µm).
-    The image model and ground-truth convention are in the module docstring.
+    Parameters are the true outer and inner diameters (µm; ``0 <= inner <= outer``), each a
+    number or one value per pixel along the axis (a contraction travelling along the vessel,
+    :func:`axial_positions_mm`), the camera configuration, a generator for the per-frame
+    noise, the time ``t_s`` (s) that sets the slow drift of the centreline, and a fixed
+    transverse offset of the centreline (µm). The image model and ground-truth convention
+    are in the module docstring.
     """
-    if not (math.isfinite(outer_diameter_um) and outer_diameter_um > 0):
-        raise InputError(
-            f"outer_diameter_um: expected a positive diameter, got {outer_diameter_um}"
-        )
-    if not (math.isfinite(inner_diameter_um) and 0 <= inner_diameter_um <= outer_diameter_um):
-        raise InputError(
-            f"inner_diameter_um: expected 0 <= inner <= outer ({outer_diameter_um}), "
-            f"got {inner_diameter_um}"
-        )
     horizontal = config.vessel_axis == "horizontal"
     n_across, n_along = (
         (config.height_px, config.width_px) if horizontal else (config.width_px, config.height_px)
     )
+    outer = np.atleast_1d(np.asarray(outer_diameter_um, dtype=float))
+    inner = np.atleast_1d(np.asarray(inner_diameter_um, dtype=float))
+    for name, value in (("outer_diameter_um", outer), ("inner_diameter_um", inner)):
+        if value.ndim != 1 or value.size not in (1, n_along):
+            raise InputError(f"{name}: expected a number or {n_along} values along the axis")
+    if not (np.all(np.isfinite(outer)) and np.all(outer > 0)):
+        raise InputError(
+            f"outer_diameter_um: expected a positive diameter, got {outer_diameter_um}"
+        )
+    if not (np.all(np.isfinite(inner)) and np.all((0 <= inner) & (inner <= outer))):
+        raise InputError(
+            f"inner_diameter_um: expected 0 <= inner <= outer ({outer_diameter_um}), "
+            f"got {inner_diameter_um}"
+        )
     static = _static(n_across, n_along, config.illumination_gradient, config.noise_sigma)
+    # edges as rows: one value, or one per column along the axis
     outer_low, inner_low, inner_high, outer_high = edge_positions_px(
-        outer_diameter_um,
-        inner_diameter_um,
+        outer[None, :],
+        inner[None, :],
         config=config,
         t_s=t_s,
         center_offset_um=center_offset_um,
     )
     sigma = config.blur_sigma_px
-    pixel_edges = np.arange(n_across + 1, dtype=float)
+    pixel_edges = np.arange(n_across + 1, dtype=float)[:, None]
     centres = pixel_edges[:-1] + 0.5
     in_vessel = _coverage(pixel_edges, outer_low, outer_high, sigma)
     in_lumen = _coverage(pixel_edges, inner_low, inner_high, sigma)
     centre = (outer_low + outer_high) / 2
     r_outer, r_inner = (outer_high - outer_low) / 2, (inner_high - inner_low) / 2
     depth = np.clip(
-        (r_outer - np.abs(centres - centre)) / max(r_outer - r_inner, 1e-12) * 2 - 0.5, 0, 1
+        (r_outer - np.abs(centres - centre)) / np.maximum(r_outer - r_inner, 1e-12) * 2 - 0.5, 0, 1
     )
     wall = WALL_OUTER_TRANSMISSION + (WALL_INNER_TRANSMISSION - WALL_OUTER_TRANSMISSION) * (
         depth * depth * (3 - 2 * depth)
     )
     profile = (1 + in_vessel * (wall - 1) + in_lumen * (LUMEN_TRANSMISSION - wall)).astype(
         np.float32
-    )[:, None]
+    )
 
     if config.lumen_texture > 0:
-        u = (centres - centre) / max(r_inner, 1e-12)
+        u = (centres - centre) / np.maximum(r_inner, 1e-12)
         rows = np.rint((np.clip(u, -1, 1) + 1) * 0.5 * (_TEXTURE_ROWS - 1)).astype(np.intp)
         weight = (in_lumen * (config.lumen_texture / BACKGROUND_GREY)).astype(np.float32)
-        image = np.take(static.texture, rows, axis=0)
-        image *= weight[:, None]
+        if rows.shape[1] == 1:
+            image = np.take(static.texture, rows[:, 0], axis=0)
+        else:
+            image = np.take_along_axis(static.texture, rows, axis=0)
+        image *= weight
         image += profile
         image *= static.illumination
     else:

@@ -14,6 +14,13 @@ Behaviour reproduced (DESIGN.md, physics sheet):
   shear removes tone and dilates the vessel (``shear_dilation_fraction`` at the inhibiting
   shear), which is why the mean wall shear stress levels off under a dP ramp.
 - The wall's cross-sectional area is conserved, so the outer diameter follows the inner.
+- With a ``conduction_velocity_mm_s``, each contraction starts at the pacemaker
+  (``pacemaker_position``, a fraction of the length) and travels both ways along the vessel
+  at that speed: the diameter at axial position x is the pacemaker's narrowing delayed by
+  |x - x_pacemaker| / velocity, on the current resting diameter
+  (:meth:`SimVessel.inner_diameter_along_um`; the simulated camera renders it). The lumped
+  hydraulics keep the pacemaker's diameter (``inner_diameter_um``). Without one the whole
+  vessel contracts at once, as before.
 
 Each vessel of a cohort draws its own parameters around the configured ones (``variability``)
 from its seed.
@@ -22,6 +29,7 @@ from its seed.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,16 +57,31 @@ class VesselProperties:
     shear_time_constant_s: float
     contraction_time_s: float
     relaxation_time_s: float
+    conduction_velocity_mm_s: float = math.inf
+    pacemaker_position: float = 0.5
 
 
 def draw_vessel(cfg: VesselConfig, rng: np.random.Generator) -> VesselProperties:
-    """Draw one vessel of a cohort: each main parameter scaled by (1 + variability * N(0, 1))."""
+    """Draw one vessel of a cohort: each main parameter scaled by (1 + variability * N(0, 1)).
+
+    With a conduction velocity, the velocity (spread the same way) and, unless configured,
+    the pacemaker position (uniform along the vessel) come from a generator spawned from
+    ``rng``, which leaves ``rng``'s own stream, and so every other draw, as it was.
+    """
 
     def spread(value: float) -> float:
         return float(value * max(0.3, 1 + cfg.variability * rng.standard_normal()))
 
     d0 = spread(cfg.passive_diameter_um)
     wall = cfg.wall_thickness_um
+    wave: dict[str, float] = {}
+    if cfg.conduction_velocity_mm_s is not None:
+        own = rng.spawn(1)[0]
+        wave["conduction_velocity_mm_s"] = float(
+            cfg.conduction_velocity_mm_s * max(0.3, 1 + cfg.variability * own.standard_normal())
+        )
+        position = cfg.pacemaker_position
+        wave["pacemaker_position"] = float(own.uniform(0, 1) if position is None else position)
     return VesselProperties(
         passive_diameter_um=d0,
         wall_area_um2=float(np.pi / 4 * ((d0 + 2 * wall) ** 2 - d0**2)),
@@ -73,6 +96,7 @@ def draw_vessel(cfg: VesselConfig, rng: np.random.Generator) -> VesselProperties
         shear_time_constant_s=cfg.shear_time_constant_s,
         contraction_time_s=spread(cfg.contraction_time_s),
         relaxation_time_s=spread(cfg.relaxation_time_s),
+        **wave,
     )
 
 
@@ -106,6 +130,10 @@ class SimVessel:
         self.activation = 0.0
         self.contraction_count = 0
         self.inner_diameter_um = self.resting_diameter_um(3.0)
+        self._resting_um = self.inner_diameter_um
+        self.time_s = 0.0
+        # the pacemaker's narrowing over the longest delay along the vessel (travelling wave)
+        self._history: deque[tuple[float, float]] = deque()
 
     def _next_threshold(self) -> float:
         return float(max(0.5, 1 + _CYCLE_CV * self.rng.standard_normal()))
@@ -172,6 +200,27 @@ class SimVessel:
             self._amplitude = p.contraction_fraction * math.sqrt(self.shear_factor())
             self.contraction_count += 1
         self.activation = self._activation() if self._since_trigger_s < math.inf else 0.0
-        self.inner_diameter_um = self.resting_diameter_um(Pavg_cmH2O) * (
-            1 - self._amplitude * self.activation
-        )
+        self._resting_um = self.resting_diameter_um(Pavg_cmH2O)
+        self.inner_diameter_um = self._resting_um * (1 - self._amplitude * self.activation)
+        self.time_s += dt_s
+        if math.isfinite(p.conduction_velocity_mm_s):
+            self._history.append((self.time_s, self._amplitude * self.activation))
+            horizon = p.length_mm / p.conduction_velocity_mm_s + 2 * dt_s
+            while self._history[0][0] < self.time_s - horizon:
+                self._history.popleft()
+
+    def inner_diameter_along_um(self, position_mm: np.ndarray) -> np.ndarray:
+        """Inner diameter (µm) now at axial positions (mm from the x = 0 end, clipped to the
+        vessel): the pacemaker's narrowing delayed by the conduction from it."""
+        p = self.props
+        x = np.clip(np.asarray(position_mm, dtype=float), 0.0, p.length_mm)
+        if not self._history:
+            return np.full(x.shape, self.inner_diameter_um)
+        delay = np.abs(x - p.pacemaker_position * p.length_mm) / p.conduction_velocity_mm_s
+        times, squeeze = np.array(self._history).T
+        return self._resting_um * (1 - np.interp(self.time_s - delay, times, squeeze))
+
+    def outer_diameter_along_um(self, position_mm: np.ndarray) -> np.ndarray:
+        """Outer diameter (µm) at axial positions, conserving the wall's area."""
+        inner = self.inner_diameter_along_um(position_mm)
+        return np.sqrt(inner**2 + 4 * self.props.wall_area_um2 / math.pi)

@@ -349,6 +349,11 @@ def test_noise_estimate_and_automatic_threshold(cohort):
         ({"diameter_um": np.ones((3, 3)), "time_s": np.arange(3)}, "diameter_um"),
         ({"diameter_um": np.ones(5), "time_s": np.arange(4)}, "time_s"),
         ({"diameter_um": np.ones(5), "time_s": [0, 1, 1, 2, 3]}, "time_s"),
+        ({"diameter_um": np.ones(5), "time_s": [0, 2, 1, 3, 4]}, "time_s"),
+        (
+            {"diameter_um": np.full(50, 600.0), "time_s": np.arange(50), "plateau_s": -1},
+            "plateau_s",
+        ),
         ({"diameter_um": np.ones(5), "time_s": [0, 1, np.nan, 2, 3]}, "time_s"),
         ({"diameter_um": [1, 2, -3, 4, 5], "time_s": np.arange(5)}, "diameter_um"),
         ({"diameter_um": [np.nan] * 5, "time_s": np.arange(5)}, "diameter_um"),
@@ -501,3 +506,16 @@ def test_a_trace_without_contractions_gives_a_typed_empty_table_and_a_stage_summ
     summary = summarize_stages(d, t, np.zeros_like(t), ["rest"])
     assert summary.loc["rest", "n_contractions"] == 0
     assert summary.loc["rest", "EDD"] != summary.loc["rest", "EDD"]  # NaN: no diastole seen
+
+
+def test_traces_too_short_or_too_broken_for_a_contraction():
+    """Shorter than one contraction: a typed table (possibly empty), never a crash; tracked
+    stretches all shorter than the smoothing window: an error naming the diameter."""
+    ts = np.arange(0.0, 1.5, 1 / FPS)
+    partial = shape(ts, 0.2, 600.0, 90.0, 0.8, 2.0)  # falls and starts to relax, no plateau
+    found = find_contractions(partial, ts)
+    assert len(found) <= 1 and not found["complete"].any()
+    broken = np.full(300, 600.0)
+    broken[np.arange(300) % 10 >= 5] = np.nan  # 5 frames tracked, 5 not, ...
+    with pytest.raises(InputError, match="diameter_um: no gap-free stretch"):
+        find_contractions(broken, np.arange(300) * 0.1)
