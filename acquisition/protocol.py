@@ -197,6 +197,10 @@ class References:
         return self.Pavg - self.dP / 2
 
 
+MAX_DURATION_S = 86400.0
+"""The longest protocol, s (24 h: 14 million ticks at 160 Hz)."""
+
+
 def reference_arrays(protocol: Protocol, rate_hz: float | None = None) -> References:
     """Sample every stage of ``protocol`` at ``rate_hz`` (default: its ``loop_rate_hz``).
 
@@ -368,6 +372,15 @@ def _limit_problems(protocol: Protocol) -> list[tuple[Loc, str]]:
                 (("stages", i, key, *loc), msg)
                 for loc, msg in _speed(getattr(stage, key), protocol)
             ]
+    if protocol.duration_s > MAX_DURATION_S:  # its references would not fit in memory
+        problems.append(
+            (
+                ("stages",),
+                f"the stages last {protocol.duration_s:g} s in all; expected at most "
+                f"{MAX_DURATION_S:g} s (24 h) for one run",
+            )
+        )
+        return problems
     return problems + _pressure_problems(protocol)
 
 

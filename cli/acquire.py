@@ -96,6 +96,8 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     configure_logging(args.debug)
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
+    # a shell starts a background job with SIGINT ignored: kill -INT must still stop the run
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     board_log = logging.getLogger("elps.acquisition.hardware.uno32")
     if board_log.getEffectiveLevel() > logging.INFO:  # the board's status lines are shown
         board_log.setLevel(logging.INFO)

@@ -67,7 +67,11 @@ def utc_now() -> str:
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON so that readers see either the old or the new file, never a partial one."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
+    try:
+        tmp.write_text(json.dumps(data, indent=1, default=_json_default))
+    except OSError as exc:  # a disk full: no partial file beside the old one; name the file
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
     os.replace(tmp, path)
 
 
@@ -102,6 +106,7 @@ class TableWriter:
         self._buffer: list[Sequence[float]] = []
         self._last_flush = time.monotonic()
         self.rows_written = 0
+        self._error: OSError | None = None
         write_json_atomic(
             self.path.with_suffix(".json"),
             {
@@ -120,7 +125,15 @@ class TableWriter:
             self.flush()
 
     def flush(self) -> None:
-        """Write buffered records to the file and hand them to the OS."""
+        """Write buffered records to the file and hand them to the OS.
+
+        A write the OS refuses (a disk full, a lost drive) raises an OSError naming the file,
+        and the table takes no more records: a retry would append after a partial record.
+        The file keeps what reached it; later calls raise the same error.
+        """
+        if self._error is not None:
+            self._buffer.clear()
+            raise self._error
         if self._buffer:
             block = np.asarray(self._buffer, dtype="<f8")
             if self._transform is not None:
@@ -130,10 +143,18 @@ class TableWriter:
                     f"{self.path.name}: expected records of {len(self.columns)} values, "
                     f"got an array of shape {block.shape}"
                 )
-            self._file.write(block.tobytes())
-            self.rows_written += len(block)
             self._buffer.clear()
-        self._file.flush()
+            try:
+                self._file.write(block.tobytes())
+                self._file.flush()
+            except OSError as exc:
+                self._error = OSError(exc.errno, exc.strerror, self._file.name)
+                try:
+                    self._file.close()
+                except OSError:
+                    pass  # the same failure again, on the bytes left in the file's buffer
+                raise self._error from None
+            self.rows_written += len(block)
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
@@ -169,7 +190,17 @@ def read_table(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
     path = Path(path)
     meta_path, bin_path = path.with_suffix(".json"), path.with_suffix(".bin")
     schema = read_json(meta_path, "table schema")
-    names = [c["name"] for c in schema["columns"]]
+    columns = schema.get("columns") if isinstance(schema, dict) else None
+    if (
+        not isinstance(columns, list)
+        or not columns
+        or not all(isinstance(c, dict) and {"name", "unit"} <= c.keys() for c in columns)
+    ):
+        raise InputError(
+            f"{meta_path}: expected a table schema, an object whose 'columns' lists "
+            "{'name', 'unit', 'description'} objects"
+        )
+    names = [c["name"] for c in columns]
     raw = np.fromfile(bin_path, dtype="<u1") if bin_path.exists() else np.zeros(0, "<u1")
     n_rec = raw.size // (8 * len(names))
     if raw.size % (8 * len(names)):
@@ -179,7 +210,7 @@ def read_table(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
             raw.size - n_rec * 8 * len(names),
         )
     data = raw[: n_rec * 8 * len(names)].view("<f8").reshape(n_rec, len(names))
-    units = {c["name"]: c["unit"] for c in schema["columns"]}
+    units = {c["name"]: c["unit"] for c in columns}
     return pd.DataFrame(data, columns=names), units
 
 
@@ -208,7 +239,10 @@ def read_metadata(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / "metadata.json"
     if not path.exists():
         raise InputError(f"{run_dir}: not a run directory (no metadata.json)")
-    return read_json(path, "run metadata")
+    metadata = read_json(path, "run metadata")
+    if not isinstance(metadata, dict):
+        raise InputError(f"{path}: expected the run's metadata, a JSON object")
+    return metadata
 
 
 class RunWriter:
@@ -272,9 +306,18 @@ class RunWriter:
         write_json_atomic(self.run_dir / "metadata.json", self.metadata)
 
     def finish(self, status: str, reason: str | None = None, **summary: Any) -> None:
-        """Close the tables and record the final status, reason and summary figures."""
+        """Close the tables and record the final status, reason and summary figures.
+
+        A table that cannot be written (a disk full) does not keep the others from closing
+        or the status from being recorded; its error is raised after them."""
+        errors: list[OSError] = []
         for table in self._tables:
-            table.close()
+            try:
+                table.close()
+            except OSError as exc:
+                errors.append(exc)
         self.events.close()
         self.metadata.update(status=status, reason=reason, end_utc=utc_now(), **summary)
         write_json_atomic(self.run_dir / "metadata.json", self.metadata)
+        if errors:
+            raise errors[0]
