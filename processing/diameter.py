@@ -679,11 +679,11 @@ def _lumen_walls(
                 & (pos[..., j] - pos[..., i] >= 0.5 * min_diameter_px / q)
             )
             shallower = np.minimum(deep_lo[..., i], deep_hi[..., j])
-            with np.errstate(invalid="ignore", divide="ignore"):
-                balance = shallower / np.maximum(deep_lo[..., i], deep_hi[..., j])
             # A lumen is wide: a bright stripe between two dark layers of one wall is not one.
             wide = np.minimum(1.0, (pos[..., j] - pos[..., i]) / (_LUMEN_WIDE_FRACTION * m))
-            value = shallower * balance * asym_lo[..., i] * asym_hi[..., j] * wide
+            with np.errstate(invalid="ignore", divide="ignore"):  # NaN scores are set to 0
+                balance = shallower / np.maximum(deep_lo[..., i], deep_hi[..., j])
+                value = shallower * balance * asym_lo[..., i] * asym_hi[..., j] * wide
             score[..., i, j] = np.where(ok & (shallower > 0), np.nan_to_num(value), 0.0)
             inside = np.maximum(inside, d[..., j])
     flat = score.reshape(score.shape[:-2] + (k * k,))
