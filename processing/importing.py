@@ -36,6 +36,7 @@ import shutil
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -517,10 +518,11 @@ def _write_frames(
 
 
 def default_out(source: str | Path) -> Path:
-    """Where ``elps-import`` writes without ``--out``: ``STEM-import`` in the current folder."""
+    """Where ``elps-import`` writes without ``--out``: ``runs/<timestamp>_<STEM>-import`` under
+    the current folder, beside the runs ``elps-acquire`` writes."""
     path = Path(source)
     stem = path.name if path.is_dir() else path.stem
-    return Path.cwd() / f"{stem}-import"
+    return Path("runs") / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}_{stem}-import"
 
 
 def import_recording(
@@ -545,11 +547,11 @@ def import_recording(
         raise InputError(f"--fps: expected a frame rate > 0 frames/s, got {fps!r}")
     if um_per_px is not None and not (math.isfinite(um_per_px) and um_per_px > 0):
         raise InputError(f"--um-per-px: expected a pixel size > 0 µm, got {um_per_px!r}")
+    if out is not None and not Path(out).parent.is_dir():
+        raise InputError(f"{out}: its folder {Path(out).parent} does not exist")
     out = Path(out) if out is not None else default_out(source)
     if out.exists():
         raise InputError(f"{out}: already exists; expected a new run directory (--out)")
-    if not out.parent.is_dir():
-        raise InputError(f"{out}: its folder {out.parent} does not exist")
     recording = probe(source, fps, progress)
     notes = list(recording.notes)
     if um_per_px is None:
@@ -592,6 +594,7 @@ def import_recording(
     t_s = raw_t - t0
     for note in notes:
         log.warning("%s", note)
+    out.parent.mkdir(parents=True, exist_ok=True)  # runs/, for the default
     staging = out.parent / f".{out.name}.importing-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)  # a previous attempt of this process id
     try:

@@ -262,3 +262,11 @@ def test_a_pressure_log_with_unknown_columns_or_no_overlap_is_refused(tmp_path):
             import_recording(tmp_path / "s.tif", 1.0, tmp_path / "run", fps=5, pressure=log)
         assert str(log) in str(error.value)
         assert not (tmp_path / "run").exists()
+
+
+def test_without_out_the_run_goes_under_runs_beside_acquired_ones(tmp_path, monkeypatch):
+    tifffile.imwrite(tmp_path / "rec.tif", vessel_frames(OUTER_PX[:6], 255))
+    monkeypatch.chdir(tmp_path)
+    run_dir = import_recording(tmp_path / "rec.tif", 1.0, None, fps=5)
+    assert run_dir.parent.resolve() == (tmp_path / "runs").resolve()
+    assert run_dir.name.endswith("_rec-import") and read_run(run_dir).video_source is not None
