@@ -27,6 +27,7 @@ from matplotlib.figure import Figure, FigureBase
 import elps
 from elps.metrics.contractions import find_contractions, summarize_stages
 from elps.processing.pipeline import OUTPUT_DIR, ProcessedRun, process_run
+from elps.processing.reader import IMPORT_BACKEND
 from elps.progress import Steps
 from elps.reports import figures, tables
 from elps.reports.html import write_html
@@ -182,33 +183,102 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _count(n: int, noun: str) -> str:
+    """``1 contraction``, ``2 contractions``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def is_imported(metadata: dict[str, Any]) -> bool:
+    """Whether the run is a recording made elsewhere (``elps-import``: no protocol ran)."""
+    return metadata.get("backend") == IMPORT_BACKEND
+
+
 def _diagonal(matrix: Any) -> str:
     if matrix is None:
         return "?"
     return "[" + ", ".join(f"{v:.4g}" for v in np.diag(np.atleast_2d(matrix))) + "]"
 
 
+def _status(metadata: dict[str, Any]) -> str:
+    status = metadata.get("status", "unknown")
+    return status + (f" ({metadata['reason']})" if metadata.get("reason") else "")
+
+
+def _stages(metadata: dict[str, Any], names: list[str]) -> str:
+    stages = metadata.get("stages") or []
+    return ", ".join(f"{s['name']} ({_fmt(float(s['duration_s']))} s)" for s in stages) or (
+        ", ".join(names)
+    )
+
+
+def _processing(processed: ProcessedRun) -> str:
+    attrs = processed.attrs
+    return (
+        f"windows of {_fmt(float(attrs.get('window_s', np.nan)))} s, "
+        f"diameter from {attrs.get('diameter_source', '?')}, compliance correction "
+        f"{'on' if attrs.get('compliance_correction') else 'off'}"
+    )
+
+
+def import_summary(processed: ProcessedRun, metadata: dict[str, Any]) -> dict[str, str]:
+    """The summary of an imported recording (``metadata.import``, :func:`is_imported`): its
+    source, the frames (count, size, times and where they came from), the calibration and
+    where it came from, the pressures' source, as label -> text. The duration is the frames'
+    count over their rate, as the contraction metrics count it (each frame one interval)."""
+    source = metadata.get("import") or {}
+    camera = metadata.get("camera") or {}
+    t = processed.frames["t_s"].to_numpy(float) if "t_s" in processed.frames else np.array([])
+    n = int(metadata.get("frames", t.size))
+    fps = float(camera.get("fps", np.nan))
+    files = ", ".join(Path(f).name for f in source.get("files") or [])
+    frames = f"{n} frames of {camera.get('width_px', '?')} × {camera.get('height_px', '?')} px"
+    if camera.get("bit_depth"):
+        frames += f", {camera['bit_depth']}-bit"
+    if t.size:
+        # to the microsecond: the clock fit leaves the first frame at 0 s within rounding
+        first, last = (round(float(v), 6) + 0.0 for v in (t[0], t[-1]))
+        frames += f", at {_fmt(first)} s to {_fmt(last)} s"
+    return {
+        "run directory": str(processed.run_dir),
+        "source recording": f"{source.get('source', camera.get('source', '?'))}"
+        + (f" ({source['kind']}: {files})" if source.get("kind") and files else ""),
+        "final status": _status(metadata),
+        "backend": f"{metadata.get('backend')} (a recording made elsewhere; no protocol ran)",
+        "imported (UTC)": str(metadata.get("start_utc", "?")),
+        "duration": f"{_fmt(n / fps)} s ({n} frames at {_fmt(fps)} fps)",
+        "frames": frames,
+        "frame times": f"from {source.get('frame_times') or 'the recording'}"
+        + (
+            f", the first (at {_fmt(float(source['t0_s']))} s in the recording) taken as 0 s"
+            if source.get("t0_s")
+            else ""
+        ),
+        "calibration": f"{_fmt(float(camera.get('um_per_px', np.nan)))} µm/px, from "
+        f"{source.get('calibration') or 'the recording'}",
+        "pressures": f"from {source['pressure']}" if source.get("pressure") else "none recorded",
+        "software version": f"imported with elps {metadata.get('package_version', '?')}, "
+        f"processed with elps {elps.__version__}",
+        "processing": _processing(processed),
+    }
+
+
 def run_summary(
     processed: ProcessedRun, metadata: dict[str, Any], names: list[str]
 ) -> dict[str, str]:
     """The run summary: protocol, status, backend, seed, times, software versions, model,
-    gains, camera and processing settings, as label -> text."""
+    gains, camera and processing settings, as label -> text; an imported recording's:
+    :func:`import_summary`."""
+    if is_imported(metadata):
+        return import_summary(processed, metadata)
     protocol = metadata.get("protocol") or {}
     model = metadata.get("model") or {}
     gains = metadata.get("gains") or {}
     camera = protocol.get("camera") or {}
-    status = metadata.get("status", "unknown")
-    if metadata.get("reason"):
-        status += f" ({metadata['reason']})"
-    stages = ", ".join(
-        f"{s['name']} ({_fmt(float(s['duration_s']))} s)" for s in metadata.get("stages") or []
-    )
-    attrs = processed.attrs
     return {
         "run directory": str(processed.run_dir),
         "protocol": f"{protocol.get('name', '?')}: {protocol.get('description', '')}".strip(),
-        "stages": stages or ", ".join(names),
-        "final status": status,
+        "stages": _stages(metadata, names),
+        "final status": _status(metadata),
         "backend": str(metadata.get("backend", "?")),
         "seed": str(metadata.get("seed")),
         "start / end (UTC)": f"{metadata.get('start_utc', '?')} / {metadata.get('end_utc', '?')}",
@@ -228,9 +298,7 @@ def run_summary(
             if camera.get("enabled", True)
             else "disabled"
         ),
-        "processing": f"windows of {_fmt(float(attrs.get('window_s', np.nan)))} s, "
-        f"diameter from {attrs.get('diameter_source', '?')}, compliance correction "
-        f"{'on' if attrs.get('compliance_correction') else 'off'}",
+        "processing": _processing(processed),
     }
 
 
@@ -298,8 +366,19 @@ def quality_warnings(
 
 
 def _sections(metadata: dict[str, Any]) -> dict[str, Any]:
+    """The protocol's :data:`CONFIGURATION_SECTIONS`, the controller's kind as the run
+    resolved it (``metadata.controller.kind``: the law used, e.g. ``offset_free (auto)``)."""
     protocol = metadata.get("protocol") or {}
-    return {k: protocol[k] for k in CONFIGURATION_SECTIONS if k in protocol}
+    sections = {k: protocol[k] for k in CONFIGURATION_SECTIONS if k in protocol}
+    used = (metadata.get("controller") or {}).get("kind")
+    controller = sections.get("controller")
+    if used and isinstance(controller, dict) and controller.get("kind") != used:
+        declared = controller.get("kind")
+        sections["controller"] = {
+            **controller,
+            "kind": f"{used} ({declared})" if declared else used,
+        }
+    return sections
 
 
 def _configuration(metadata: dict[str, Any]) -> str:
@@ -313,8 +392,60 @@ def _diameter_unit(processed: ProcessedRun) -> str:
     return "um"
 
 
+def has_references(processed: ProcessedRun) -> bool:
+    """Whether the run has pressure references (a run the ELPS controlled; not an imported
+    recording): its report then shows how the pressures tracked them."""
+    return figures.has_data(processed.ticks, "dP_ref", "Pavg_ref")
+
+
+def _diameters(processed: ProcessedRun) -> pd.DataFrame:
+    """The diameters to plot against time: the frames' when the video was tracked, else the
+    ticks'."""
+    frames = processed.frames
+    return frames if figures.has_data(frames, "t_s", "inner_diameter") else processed.ticks
+
+
+NO_SYRINGES = (
+    " No flow, wall shear stress or syringe panels: the run has no syringe positions (x1, x2)."
+)
+"""Said once, in the window means' caption, of a run without syringes."""
+
+WINDOW_QUANTITIES = {
+    "Q_mean": "flow through the vessel Q (Eq. 9)",
+    "inner_diameter": "inner diameter D",
+    "tau_w": "wall shear stress τ_{w} (Eq. 11)",
+}
+"""What the window means' caption calls the panels of
+:func:`elps.reports.figures.windows_figure`."""
+
+
+def _windows_caption(processed: ProcessedRun, frequency: bool) -> str:
+    window_s = number(float(processed.attrs.get("window_s", np.nan)))
+    shown = [WINDOW_QUANTITIES[c] for c in figures.window_panels(processed.windows)]
+    syringes = figures.has_data(processed.ticks, "x1", "x2")
+    truth = " Crosses: the simulator's truth." if "true_Q_mean" in processed.windows else ""
+    return (
+        f"Window means (cf. Fig. 7 of {PAPER}) over windows of {window_s} s: "
+        + ", ".join(shown)
+        + (" and contraction frequency" if frequency else "")
+        + ("; the syringe positions and the valve state." if syringes else "." + NO_SYRINGES)
+        + truth
+    )
+
+
+def _recording_caption(processed: ProcessedRun, metadata: dict[str, Any]) -> str:
+    named = {"Pavg": "the mean pressure P_{avg}", "dP": "the pressure difference ΔP"}
+    pressures = [named[q] for q in named if figures.has_data(processed.ticks, q)]
+    source = (metadata.get("import") or {}).get("pressure")
+    text = "The vessel's outer and inner diameter"
+    if pressures:
+        text += ", " + " and ".join(pressures) + (f" (from {source})" if source else "")
+    return text + " against time."
+
+
 def _figures(
     processed: ProcessedRun,
+    metadata: dict[str, Any],
     names: list[str],
     tracking: pd.DataFrame,
     metrics: pd.DataFrame,
@@ -323,25 +454,43 @@ def _figures(
     unit = _diameter_unit(processed)
     cm = unit_symbol("cmH2O")
     rms = tracking.loc["all"]
-    drawings: list[tuple[str, Callable[..., FigureBase | None]]] = [
-        (
-            f"Pressure tracking, diameter and valve (cf. Fig. 4/5 of {PAPER}). Reference "
-            "(dashed) and measured pressure difference ΔP = P1 − P2 and mean pressure "
-            "P_{avg} = (P1 + P2)/2, the vessel's diameter and the valve state; protocol "
-            f"stages shaded. RMS tracking error over the run: ΔP {rms['dP_rms_error']:.3f} "
-            f"{cm}, P_{{avg}} {rms['Pavg_rms_error']:.3f} {cm}.",
-            functools.partial(figures.tracking_figure, processed.ticks, names, diameter_unit=unit),
+    drawings: list[tuple[str, Callable[..., FigureBase | None]]] = []
+    if has_references(processed):
+        drawings.append(
+            (
+                f"Pressure tracking, diameter and valve (cf. Fig. 4/5 of {PAPER}). Reference "
+                "(dashed) and measured pressure difference ΔP = P1 − P2 and mean pressure "
+                "P_{avg} = (P1 + P2)/2, the vessel's diameter and the valve state; protocol "
+                f"stages shaded. RMS tracking error over the run: ΔP {rms['dP_rms_error']:.3f} "
+                f"{cm}, P_{{avg}} {rms['Pavg_rms_error']:.3f} {cm}.",
+                functools.partial(
+                    figures.tracking_figure, processed.ticks, names, diameter_unit=unit
+                ),
+            )
         )
-    ]
+    else:
+        drawings.append(
+            (
+                _recording_caption(processed, metadata),
+                functools.partial(
+                    figures.recording_figure,
+                    _diameters(processed),
+                    processed.ticks,
+                    names,
+                    diameter_unit=unit,
+                ),
+            )
+        )
     if len(contractions) or len(metrics):
         t, d, _ = diameter_trace(processed)
         complete = int(contractions["complete"].to_numpy(bool).sum())
         drawings.append(
             (
-                f"Inner diameter with the detected contractions: {len(contractions)} "
-                f"contractions, {complete} complete (relaxed before the next one). Onset and "
-                "end-diastolic diameter EDD, end-systole and end-systolic diameter ESD, end "
-                "of relaxation; hollow markers: incomplete contractions.",
+                f"Inner diameter with the detected contractions: "
+                f"{_count(len(contractions), 'contraction')}, {complete} complete (relaxed "
+                "before the next one). Onset and end-diastolic diameter EDD, end-systole and "
+                "end-systolic diameter ESD, end of relaxation; hollow markers: incomplete "
+                "contractions.",
                 functools.partial(
                     figures.contractions_figure,
                     t,
@@ -353,15 +502,9 @@ def _figures(
                 ),
             )
         )
-    window_s = number(float(processed.attrs.get("window_s", np.nan)))
-    truth = " Crosses: the simulator's truth." if "true_Q_mean" in processed.windows else ""
     drawings.append(
         (
-            f"Window means (cf. Fig. 7 of {PAPER}) over windows of {window_s} s: flow through "
-            "the vessel Q (Eq. 9), inner diameter D, wall shear stress τ_{w} (Eq. 11)"
-            + (" and contraction frequency" if len(metrics) else "")
-            + "; the syringe positions and the valve state."
-            + truth,
+            _windows_caption(processed, bool(len(metrics))),
             functools.partial(
                 figures.windows_figure,
                 processed.windows,
@@ -373,18 +516,21 @@ def _figures(
         )
     )
     if any(f.success and f.used for f in processed.fits):
+        fits_table = 1 + bool(len(metrics)) + has_references(processed)
         drawings.append(
             (
                 f"Trend fits of the window means (cf. Fig. 8 of {PAPER}): one panel per "
                 "quantity and selection of windows, each model's curve with its R² "
-                f"(Table {2 + bool(len(metrics))}).",
+                f"(Table {fits_table}).",
                 functools.partial(figures.fits_figure, processed.windows, processed.fits),
             )
         )
-    return [
-        ReportFigure(caption=caption, figure=laid_out(draw()), draw=draw)
-        for caption, draw in drawings
-    ]
+    out = []
+    for caption, draw in drawings:
+        drawn = draw()
+        if drawn is not None:
+            out.append(ReportFigure(caption=caption, figure=laid_out(drawn), draw=draw))
+    return out
 
 
 def _tables(
@@ -401,11 +547,12 @@ def _tables(
                 metrics, f"Contraction metrics per stage (cf. Table 2 of {PAPER})."
             )
         )
-    out.append(
-        tables.tracking_table(
-            tracking, "Pressure tracking errors per stage.", figures.START_TRANSIENT_S
+    if has_references(processed):
+        out.append(
+            tables.tracking_table(
+                tracking, "Pressure tracking errors per stage.", figures.START_TRANSIENT_S
+            )
         )
-    )
     if len(fits):
         out.append(
             tables.fits_table(
@@ -446,10 +593,13 @@ def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunR
         metrics=metrics,
         contractions=contractions,
         fits=fits,
-        figures=tuple(_figures(processed, names, tracking, metrics, contractions)),
+        figures=tuple(_figures(processed, metadata, names, tracking, metrics, contractions)),
         tables=tuple(_tables(processed, tracking, metrics, fits, len(table) - len(made))),
         settings=tables.configuration_table(
-            _sections(metadata), "The resolved protocol's settings."
+            _sections(metadata),
+            "The recording's settings."
+            if is_imported(metadata)
+            else "The resolved protocol's settings.",
         ),
         fits_not_made=len(table) - len(made),
     )

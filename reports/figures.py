@@ -11,8 +11,11 @@ PDF places the same figure on its pages). Inputs are the tables of
 
 - :func:`tracking_figure`: the paper's Fig. 4/5 -- reference and measured dP and Pavg,
   diameter and valve state against time; :func:`tracking_errors` per stage.
+- :func:`recording_figure`: a run without references (an imported recording) -- outer and
+  inner diameter and, where recorded, Pavg and dP against time.
 - :func:`windows_figure`: Fig. 7 -- window means Q_mean, inner diameter and tau_w (Eq. 9,
-  11), the contraction frequency per window, the syringe positions x1, x2 and the valve.
+  11), the contraction frequency per window, the syringe positions x1, x2 and the valve
+  (the panels of the quantities the run has: :func:`window_panels`).
 - :func:`fits_figure`: Fig. 8 -- trend fits over the windows they used.
 - :func:`contractions_figure`: the diameter trace with the detected contractions.
 - :func:`cohort_figure`: Fig. 6b -- a value per vessel in two stages, mean ± SEM, paired p.
@@ -229,6 +232,75 @@ def window_frequency(windows: pd.DataFrame, contractions: pd.DataFrame) -> np.nd
     return (hi - lo) / windows["duration_s"].to_numpy(float) * 60.0
 
 
+def has_data(table: pd.DataFrame, *columns: str) -> bool:
+    """Whether every one of ``columns`` is in ``table`` with at least one finite value."""
+    return all(c in table and np.isfinite(table[c].to_numpy(float)).any() for c in columns)
+
+
+@styled
+def recording_figure(
+    diameters: pd.DataFrame,
+    ticks: pd.DataFrame,
+    stage_names: Sequence[str],
+    *,
+    diameter_unit: str = "um",
+    fig: FigureBase | None = None,
+) -> FigureBase | None:
+    """A run without references (an imported recording): the outer and inner diameter
+    (``diameters``: ``t_s``, ``outer_diameter``, ``inner_diameter``, in ``diameter_unit``)
+    and, when the ticks have them, Pavg and dP (cmH2O) against time (s), the stages shaded
+    and named. Panels only of what has data; ``None`` when nothing has."""
+    columns = [
+        (c, options)
+        for c, options in (
+            ("outer_diameter", {"color": "C1", "label": "outer diameter"}),
+            ("inner_diameter", {"color": "C2", "label": "inner diameter"}),
+        )
+        if has_data(diameters, c)
+    ]
+    pressures = [q for q in ("Pavg", "dP") if has_data(ticks, q)]
+    rows = bool(columns) + len(pressures)
+    if not rows:
+        return None
+    fig = target(fig, 1.0 + 1.4 * rows)
+    axes = list(fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0])
+    spans = stage_spans(ticks)
+    handles: list = []
+    panels = iter(axes)
+    if columns:
+        ax = next(panels)
+        _shade_stages(ax, spans)
+        s = _stride(len(diameters))
+        t = diameters["t_s"].to_numpy()[s]
+        for column, options in columns:
+            handles += ax.plot(t, diameters[column].to_numpy()[s], **options)
+        ax.set_ylabel(with_unit("diameter", diameter_unit))
+    s = _stride(len(ticks))
+    tt = ticks["t_s"].to_numpy()[s]
+    for q, ax in zip(pressures, panels, strict=True):
+        _shade_stages(ax, spans)
+        ax.plot(tt, ticks[q].to_numpy()[s], color="C0")
+        ax.set_ylabel(mathtext(quantity(q)))
+    _label_stages(axes[0], spans, stage_names, _width_in(fig))
+    times = np.r_[diameters["t_s"].to_numpy(float), ticks["t_s"].to_numpy(float)]
+    times = times[np.isfinite(times)]
+    _time_axes(axes, times.min() if times.size else 0.0, times.max() if times.size else 0.0)
+    fig.align_ylabels(axes)
+    if len(handles) > 1:
+        _legend_above(fig, handles)
+    return fig
+
+
+WINDOW_PANELS = ("Q_mean", "inner_diameter", "tau_w")
+"""Window means :func:`windows_figure` draws, in order, where the run has them."""
+
+
+def window_panels(windows: pd.DataFrame, frequency: bool = False) -> list[str]:
+    """The columns :func:`windows_figure` draws a panel of: those of :data:`WINDOW_PANELS`
+    with data, then ``frequency`` (the contraction frequency) when asked for."""
+    return [c for c in WINDOW_PANELS if has_data(windows, c)] + (["frequency"] if frequency else [])
+
+
 @styled
 def windows_figure(
     windows: pd.DataFrame,
@@ -238,26 +310,31 @@ def windows_figure(
     *,
     diameter_unit: str = "um",
     fig: FigureBase | None = None,
-) -> FigureBase:
+) -> FigureBase | None:
     """Fig. 7 style: per window (at ``t_mid_s``) the mean flow ``Q_mean`` (µL/min, Eq. 9),
     mean inner diameter (``diameter_unit``) and mean wall shear stress ``tau_w`` (dyn/cm²,
     Eq. 11), the contraction frequency per window (1/min, :func:`window_frequency`, when
     ``contractions`` are given), and the syringe positions x1, x2 (mm) with the valve state
-    from the ticks."""
-    panels = [
-        ("Q_mean", quantity("Q_mean")),
-        ("inner_diameter", quantity("inner_diameter", diameter_unit)),
-        ("tau_w", quantity("tau_w")),
-    ]
+    from the ticks. Only the panels of what the run has (:func:`window_panels`; the syringe
+    panel when the ticks have x1 and x2); ``None`` when it has none of them."""
+    labels = {
+        "Q_mean": quantity("Q_mean"),
+        "inner_diameter": quantity("inner_diameter", diameter_unit),
+        "tau_w": quantity("tau_w"),
+        "frequency": "contractions\n(min⁻¹)",
+    }
+    panels = [(c, labels[c]) for c in window_panels(windows, contractions is not None)]
     if contractions is not None:
-        panels.append(("frequency", "contractions\n(min⁻¹)"))
         windows = windows.assign(frequency=window_frequency(windows, contractions))
-    fig = target(fig, 1.1 * len(panels) + 1.5)
-    axes = fig.subplots(len(panels) + 1, 1, sharex=True)
+    syringes = has_data(ticks, "x1", "x2")
+    if not panels and not syringes:
+        return None
+    fig = target(fig, 1.1 * len(panels) + (1.5 if syringes else 0.7))
+    axes = fig.subplots(len(panels) + syringes, 1, sharex=True, squeeze=False)[:, 0]
     spans = stage_spans(ticks)
     t = windows["t_mid_s"].to_numpy()
     key: dict[str, Line2D] = {}
-    for ax, (column, label) in zip(axes[:-1], panels, strict=True):
+    for ax, (column, label) in zip(axes[: len(panels)], panels, strict=True):
         _shade_stages(ax, spans)
         (key["window"],) = ax.plot(
             t, windows[column].to_numpy(), "o-", ms=3, color="C0", label="window mean"
@@ -270,28 +347,37 @@ def windows_figure(
         ax.set_ylabel(mathtext(label))
     handles = list(key.values())
     _label_stages(axes[0], spans, stage_names, _width_in(fig))
-    ax = axes[-1]
-    _shade_stages(ax, spans)
     s = _stride(len(ticks))
     tt = ticks["t_s"].to_numpy()[s]
-    handles += ax.plot(tt, ticks["x1"].to_numpy()[s], color="C4", label="syringe 1")
-    handles += ax.plot(tt, ticks["x2"].to_numpy()[s], color="C9", label="syringe 2")
-    ax.set_ylabel("syringe\nposition (mm)")
-    valve = ax.twinx()
-    handles += valve.step(
-        tt, ticks["valve"].to_numpy()[s], where="post", color="C3", lw=0.6, label="valve"
-    )
-    valve.set_ylim(-0.25, 1.25)
-    valve.set_yticks([0, 1], ["off", "on"])
-    valve.set_ylabel("valve")
-    valve.tick_params(labelsize=style.SMALL_PT, width=0.6, length=3)
-    valve.spines["top"].set_visible(False)
+    if syringes:
+        handles += _syringes_and_valve(axes[-1], spans, tt, ticks.iloc[s])
     t0 = min(tt[0] if tt.size else np.inf, t[0] if t.size else np.inf)
     t1 = max(tt[-1] if tt.size else -np.inf, t[-1] if t.size else -np.inf)
     _time_axes(axes, t0, t1)
     fig.align_ylabels(axes)
     _legend_above(fig, handles)
     return fig
+
+
+def _syringes_and_valve(
+    ax: Axes, spans: list[tuple[int, float, float]], t: np.ndarray, ticks: pd.DataFrame
+) -> list:
+    """The syringe positions x1, x2 (mm) and, on a second axis, the valve state in ``ax``;
+    the legend handles."""
+    _shade_stages(ax, spans)
+    handles = ax.plot(t, ticks["x1"].to_numpy(), color="C4", label="syringe 1")
+    handles += ax.plot(t, ticks["x2"].to_numpy(), color="C9", label="syringe 2")
+    ax.set_ylabel("syringe\nposition (mm)")
+    valve = ax.twinx()
+    handles += valve.step(
+        t, ticks["valve"].to_numpy(), where="post", color="C3", lw=0.6, label="valve"
+    )
+    valve.set_ylim(-0.25, 1.25)
+    valve.set_yticks([0, 1], ["off", "on"])
+    valve.set_ylabel("valve")
+    valve.tick_params(labelsize=style.SMALL_PT, width=0.6, length=3)
+    valve.spines["top"].set_visible(False)
+    return handles
 
 
 @styled

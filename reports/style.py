@@ -77,6 +77,7 @@ UNIT_SYMBOLS = {
     "dyn/cm2": "dyn/cm²",
     "um/px": "µm/px",
     "um/min": "µm/min",
+    "um/cmH2O": "µm/cmH₂O",
     "1/min": "min⁻¹",
     "deg": "°",
     "1": "",
@@ -108,7 +109,7 @@ def unit_symbol(unit: str) -> str:
 def symbols(text: str) -> str:
     """``text`` with every stored unit name that stands as a word (``5 um``, ``um/px``,
     ``cmH2O``) written with its symbol."""
-    for name in ("um/px", "um/min", "uL/min", "uL/s", "dyn/cm2", "cmH2O"):
+    for name in ("um/px", "um/min", "um/cmH2O", "uL/min", "uL/s", "dyn/cm2", "cmH2O"):
         text = text.replace(name, UNIT_SYMBOLS[name])
     return re.sub(r"(?<![\w/])(um|uL)(?![\w/])", lambda m: UNIT_SYMBOLS[m.group(1)], text)
 

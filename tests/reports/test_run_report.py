@@ -30,6 +30,7 @@ from elps.reports.content import (
 )
 from elps.reports.html import run_html
 from elps.reports.pdf import A4_IN, Document, run_pages
+from elps.rundir import read_metadata
 
 
 @pytest.fixture(scope="module")
@@ -181,7 +182,8 @@ def test_report_content(processed):
     assert captions[1].startswith("Inner diameter with the detected contractions")
     assert captions[2].startswith("Window means")
     assert "RMS tracking error over the run: ΔP" in captions[0]
-    assert f"{len(report.contractions)} contractions" in captions[1]
+    n = len(report.contractions)
+    assert f"{n} contraction{'' if n == 1 else 's'}," in captions[1]
     # only the fits made are tabled; the others are counted (fits.csv keeps their reasons)
     made = processed.fits_table["success"].astype(bool)
     assert len(report.fits) == made.sum() and report.fits_not_made == (~made).sum()
@@ -373,3 +375,11 @@ def test_long_tables_continue_and_wide_ones_split_with_their_row_labels():
     parts = [c for c in cells if c.startswith("Wide. Part")]
     assert len(parts) >= 3 and cells.count("EDD (µm)") == len(parts)
     assert sorted(c for c in cells if c.startswith("stage_")) == sorted(wide.header[1:])
+
+
+def test_the_configuration_shows_the_controller_kind_the_run_used(written):
+    used = read_metadata(written.run_dir)["controller"]["kind"]
+    rows = written.settings.rows
+    controller = rows[rows.index(("controller",)) + 1 :]
+    kind = next(value for setting, value in controller if setting == "kind")
+    assert kind == f"{used} (auto)"  # the protocol leaves the kind to the run
