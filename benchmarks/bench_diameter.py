@@ -706,24 +706,34 @@ def bench_vasotracker_simulated(n_frames: int) -> pd.DataFrame:
 
 def bench_distractors(n_seeds: int, n_frames: int = 16) -> pd.DataFrame:
     """Table 6: the distractor family (scenes.py, independent of the simulated camera), fresh
-    seeds each run: per kind, outer RMS and the worst frame over all its frames, the fraction
-    of frames with an inner diameter (every scene's lumen is open) and the inner RMS."""
+    seeds each run (printed, so that a run can be repeated with scenes.render): per kind,
+    outer RMS, the worst frame and the frames within 1 px over all its frames, the fraction of
+    frames with an inner diameter (every scene's lumen is open), the inner RMS and the frames
+    within 1 px, and the tracking rate (track_frames on the kind's 16-frame scenes, in
+    memory; short stacks, so below the rate of table 1)."""
     seeds = np.random.default_rng().integers(0, 2**31, n_seeds)
+    print("distractor seeds:", ", ".join(str(s) for s in seeds), flush=True)
     rows = {}
     for kind in scenes.KINDS:
-        outer, inner = [], []
+        outer, inner, tracking_s = [], [], 0.0
         for seed in seeds:
             scene = scenes.render(kind, int(seed), n_frames)
+            start = time.perf_counter()
             table = track_frames(scene.frames, axis=scene.axis)
+            tracking_s += time.perf_counter() - start
             outer.append(table["outer_diameter"].to_numpy() - scene.outer_px)
             inner.append(table["inner_diameter"].to_numpy() - scene.inner_px)
         eo, ei = np.concatenate(outer), np.concatenate(inner)
-        rows[kind] = {
-            "outer_rms_px": float(np.sqrt(np.mean(eo**2))),
-            "outer_worst_px": float(np.max(np.abs(eo))),
-            "inner_coverage_%": 100 * float(np.isfinite(ei).mean()),
-            "inner_rms_px": float(np.sqrt(np.nanmean(ei**2))),
-        }
+        with np.errstate(invalid="ignore"):
+            rows[kind] = {
+                "outer_rms_px": float(np.sqrt(np.mean(eo**2))),
+                "outer_worst_px": float(np.max(np.abs(eo))),
+                "outer_within_1px_%": 100 * float(np.mean(np.abs(eo) <= 1.0)),
+                "inner_coverage_%": 100 * float(np.isfinite(ei).mean()),
+                "inner_rms_px": float(np.sqrt(np.nanmean(ei**2))),
+                "inner_within_1px_%": 100 * float(np.mean(np.abs(ei) <= 1.0)),
+                "frames_per_s": eo.size / tracking_s,
+            }
     return pd.DataFrame(rows).T
 
 

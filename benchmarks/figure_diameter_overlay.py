@@ -3,11 +3,12 @@ the real artery's wall profiles with ELPS's and VasoTracker 2's outer edges.
 
 Overlay figure: (a) the real artery (../shared/data/vasotracker_artery, or $ELPS_SHARED_DATA)
 at the start, (b) at full constriction, (c) a hard synthetic frame (pin near the wall,
-bubbles, focus drift), each with the outer (red) and inner (cyan) edge found on every scan
-line, lines the robust combination rejected as crosses; (d) a zoom on the left wall of (a)
-with ELPS's outer edge and VasoTracker 2's on its ten scan lines (its edge rule rerun,
-:func:`bench_diameter.vasotracker_rule`, which reproduces its output); (e) outer and inner
-diameter over the real video, ELPS against VasoTracker 2's own output.
+bubbles, focus drift), (f) a thin low-contrast wall in a textured lumen (benchmarks/scenes.py,
+seed 0, its narrowest frame: a zoom on the upper wall), each with the outer (red) and inner
+(cyan) edge found on every scan line, lines the robust combination rejected as crosses; (d) a
+zoom on the left wall of (a) with ELPS's outer edge and VasoTracker 2's on its ten scan lines
+(its edge rule rerun, :func:`bench_diameter.vasotracker_rule`, which reproduces its output);
+(e) outer and inner diameter over the real video, ELPS against VasoTracker 2's own output.
 
 Profile figure: (a)-(h) the grey profiles VasoTracker 2 measures (its scan lines, 20 rows
 each) across the left and right walls, with ELPS's outer edge, VasoTracker's (21-px boxcars,
@@ -32,6 +33,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+import scenes  # noqa: E402  (benchmarks/scenes.py: the distractor family)
 from bench_diameter import (  # noqa: E402
     VASOTRACKER_SMOOTH_PX,
     artery_paths,
@@ -97,8 +99,19 @@ def overlay_figure(frames: np.ndarray, theirs: pd.DataFrame, out: Path) -> None:
     vt_lines = vasotracker_lines(frames[:1])
     vt_rows, vt_edges, _ = vasotracker_rule(frames[:1])
 
-    fig = plt.figure(figsize=(13, 8.6))
-    grid = fig.add_gridspec(2, 3)
+    # A thin, low-contrast wall in a coarsely textured lumen (the distractor family's renderer),
+    # at its narrowest frame: the inner edges follow the wall along the axis.
+    thin = scenes.render("thin_wall", 0, n_frames=12)
+    k_thin = int(np.argmin(thin.outer_px))
+    thin_edges = detect_edges(thin.frames, axis=thin.axis)
+    thin_table = track_frames(thin.frames, axis=thin.axis)
+    thin_error = (
+        thin_table["outer_diameter"][k_thin] - thin.outer_px[k_thin],
+        thin_table["inner_diameter"][k_thin] - thin.inner_px[k_thin],
+    )
+
+    fig = plt.figure(figsize=(17, 8.6))
+    grid = fig.add_gridspec(2, 4)
     draw(
         fig.add_subplot(grid[0, 0]),
         frames[0],
@@ -123,6 +136,19 @@ def overlay_figure(frames: np.ndarray, theirs: pd.DataFrame, out: Path) -> None:
         0,
         f"(c) synthetic: pin, bubbles, +{defocus_px:.1f} px defocus; outer error {error:+.2f} px",
     )
+
+    ax = fig.add_subplot(grid[0, 3])
+    draw(
+        ax,
+        thin.frames[k_thin],
+        thin_edges,
+        k_thin,
+        f"(f) thin wall ({(thin.outer_px - thin.inner_px)[k_thin] / 2:.1f} px), textured lumen;\n"
+        f"errors: outer {thin_error[0]:+.2f}, inner {thin_error[1]:+.2f} px",
+    )
+    top = float(np.nanmedian(thin_edges.outer_low_px[k_thin]))
+    ax.set_xlim(240, 400)
+    ax.set_ylim(top + 50, top - 30)
 
     ax = fig.add_subplot(grid[1, 0])
     low = vt_lines.outer_low_px[0]

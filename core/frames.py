@@ -4,7 +4,10 @@ store, :mod:`elps.video`), a multi-page TIFF stack (tifffile), or any video file
 
 Video files decode to uint8. TIFF pages keep their depth: 8-bit pages are uint8, 12- and
 16-bit pages uint16 (levels as stored, not rescaled), so that a tracker sees every grey level
-the camera recorded; colour pages are turned to their luma."""
+the camera recorded; colour pages are turned to their luma. A file of one page whose samples
+are stored as separate planes is a stack of that many grey frames: tifffile writes a 3- or
+4-frame grey stack (``tifffile.imwrite(path, frames)``) as one page of 3 or 4 planes, marked RGB,
+unless told otherwise (a colour camera interleaves its samples)."""
 
 from __future__ import annotations
 
@@ -68,6 +71,14 @@ def _grey(path: Path, index: int, image: np.ndarray) -> np.ndarray:
     return image
 
 
+def _planes_are_frames(pages: tifffile.TiffPages) -> bool:
+    """A single page of separate sample planes: a short grey stack (module docstring)."""
+    if len(pages) != 1:
+        return False
+    page = pages[0]
+    return page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and page.samplesperpixel > 1
+
+
 def tiff_page(path: Path, index: int, page: tifffile.TiffPage) -> np.ndarray:
     """Page ``index`` of the TIFF at ``path`` as (h, w) uint8 or uint16 grey (colour pages:
     their luma, at their own depth); an :class:`InputError` for any other sample type. A
@@ -77,6 +88,8 @@ def tiff_page(path: Path, index: int, page: tifffile.TiffPage) -> np.ndarray:
         image = page.asarray()
     except ValueError:  # no decoder for its compression in tifffile alone
         image = _cv2_pages(path, index, 1)[0]
+    if page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and image.ndim == 3:
+        image = np.moveaxis(image, 0, -1)  # colour planes, interleaved for the luma
     return _grey(path, index, image)
 
 
@@ -108,6 +121,13 @@ def _tiff_chunks(path: Path, chunk_frames: int) -> Iterator[np.ndarray]:
         total = len(pages)
         if total == 0:
             raise InputError(f"{path}: a TIFF with no page; expected at least one frame")
+        if _planes_are_frames(pages):
+            planes = pages[0].asarray()
+            for start in range(0, len(planes), chunk_frames):
+                yield np.stack(
+                    [_grey(path, 0, plane) for plane in planes[start : start + chunk_frames]]
+                )
+            return
         first = tiff_page(path, 0, pages[0])
         try:
             pages[0].asarray()
@@ -137,6 +157,8 @@ def frame_count(source: str | Path) -> int:
     if path.suffix.lower() in _TIFF_SUFFIXES:
         with _open_tiff(path) as tif:
             total = len(tif.pages)
+            if _planes_are_frames(tif.pages):
+                total = tif.pages[0].samplesperpixel
         if total == 0:
             raise InputError(f"{path}: a TIFF with no page; expected at least one frame")
         return total

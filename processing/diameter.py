@@ -39,6 +39,10 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
    line's wall rounded up to a multiple of 0.25 px below ``edge_sigma_px`` (within
    [``min_inner_sigma_px``, ``edge_sigma_px``]): the wall brightens towards the lumen before
    the step into it, and a wider derivative merges the two into one peak inside the wall.
+   In stacks where the lumen's texture is strong against the wall's step (low clarity),
+   specks of texture stop the walk: there each wall's inner edge is the optimal path along
+   the axis through the lines' rising edges (dynamic programming, :func:`_inner_path`) that
+   keeps the wall's thickness. Thin walls have both edges freed of each other's pull.
 5. Robust combination. Per frame, Siegel's repeated-median line through the per-line
    diameters along the axis (a tapering vessel is not an outlier; up to half of the lines
    may be wrong); lines further than ``outlier_mad`` robust sigmas from it are rejected; the
@@ -50,8 +54,10 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
 6. Temporal consistency. A frame whose diameter departs from both neighbours, in the same
    direction, by more than ``jump_mad`` robust sigmas of the frame-to-frame change is a
    jump: flagged with its confidence halved (``jumps="flag"``) or set to NaN
-   (``jumps="reject"``). A steep but monotonic change (a contraction) is not a jump. An
-   optional centred running median over ``smooth_frames`` frames (off by default).
+   (``jumps="reject"``). A steep but monotonic change (a contraction) is not a jump. Each
+   wall's position is tested the same way (a wall that jumps onto something else for a frame
+   while the diameter hides it). An optional centred running median over ``smooth_frames``
+   frames (off by default).
 
 Confidence per frame: the fraction of the lines that agree, times an edge-contrast score
 (the outer edges' gradient over the derivative's noise, saturating at ``full_contrast_snr``).
@@ -715,37 +721,36 @@ def _lumen_walls(
     return edges[0], edges[1]
 
 
-def _deblend_outer(
+def _deblend(
     strength: np.ndarray,
     sign: float,
     outer_u: np.ndarray,
     inner_u: np.ndarray,
     sigma_px: float,
-    cross: np.ndarray,
-    thin_wall_px: float,
-) -> np.ndarray:
-    """Outer edges (n, L) freed of the pull of the wall's inner edge under blur.
+    usable: np.ndarray,
+    both: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One wall's edges (n, L) freed of each other's pull under blur.
 
     ``sign`` x ``strength`` (n, L, U) is the falling derivative at ``sigma_px`` in one wall's
-    inward coordinate u, ``outer_u`` its peak (the measured outer edge) and ``inner_u`` the inner
-    edge. Blurred, the wall is a falling step (height c) at a and a rising one (c') at b: the
-    derivative is c g(u - a) - c' g(u - b) with g a Gaussian of the total blur sigma, whose
-    falling peak lies outwards of a by delta solving c delta g(delta) = c' (delta - w)
-    g(delta - w), w = b - a: up to a pixel per wall when the wall is not much thicker than the
-    blur. sigma is found per frame from the outer lobes (median over the lines of the fall
-    of the derivative 2 samples outside each peak), c and c' from the two peaks' heights.
-    Lines whose wall is under ``thin_wall_px`` (measured at another scale) are left alone.
+    inward coordinate u, ``outer_u`` its peak (the measured outer edge) and ``inner_u`` the
+    rising one's (the inner edge). Blurred, the wall is a falling step (height c) at a and a
+    rising one (c') at b: the derivative is c g(u - a) - c' g(u - b) with g a Gaussian of the
+    total blur sigma, whose falling peak lies outwards of a by delta solving c delta g(delta) =
+    c' (delta - w) g(delta - w), w = b - a: up to a pixel per wall when the wall is not much
+    thicker than the blur. sigma is found per frame from the outer lobes (median over the
+    lines of the fall of the derivative 2 samples outside each peak), c and c' from the two
+    peaks' heights. With ``both`` (a wall thinner than the blur: the two peaks repel each
+    other) the inner edge is freed as well, the two offsets and w found together in a few
+    rounds; otherwise only the outer edge moves (w is then the peaks' distance). Lines not
+    ``usable`` are left alone. Returns (outer, inner).
     """
     width = strength.shape[-1]
     take = lambda a, i: sign * np.take_along_axis(a, i[..., None], axis=-1)[..., 0]  # noqa: E731
     peak = np.clip(np.round(np.nan_to_num(outer_u)), 2, width - 1).astype(np.intp)
     s0, s2 = take(strength, peak), take(strength, peak - 2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        usable = (
-            (np.isfinite(outer_u) & np.isfinite(inner_u) & (cross - outer_u >= thin_wall_px))
-            & (s0 > 0)
-            & (s2 > 0)
-        )
+        usable = usable & np.isfinite(outer_u) & np.isfinite(inner_u) & (s0 > 0) & (s2 > 0)
         spread = ((peak - 2 - outer_u) ** 2 - (peak - outer_u) ** 2) / (
             2 * (np.log(s0) - np.log(s2))
         )
@@ -755,16 +760,30 @@ def _deblend_outer(
     # The two steps' heights from the two peaks' (the inner one at this scale too).
     inner = np.clip(np.round(np.nan_to_num(inner_u)), 0, width - 1).astype(np.intp)
     rise = -take(strength, inner)
-    w = inner_u - outer_u
+    measured = inner_u - outer_u
+    w = measured
+    delta_in = np.zeros_like(w)
     g0 = 1.0 / np.sqrt(2 * np.pi * var)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        gw = g0 * np.exp(-(w**2) / (2 * var))
-        det = g0**2 - gw**2
-        c = (g0 * s0 + gw * rise) / det
-        c_in = (g0 * rise + gw * s0) / det
-        delta = _peak_offset(c, c_in, w, var)
-        ok = usable & (c > 0) & (c_in > 0) & np.isfinite(delta) & (np.abs(delta) < 0.25 * w)
-    return np.where(ok, outer_u - delta, outer_u)
+        for _ in range(4 if both else 1):
+            gw = g0 * np.exp(-(w**2) / (2 * var))
+            det = g0**2 - gw**2
+            c = (g0 * s0 + gw * rise) / det
+            c_in = (g0 * rise + gw * s0) / det
+            delta = _peak_offset(c, c_in, w, var)
+            if both:
+                delta_in = _peak_offset(c_in, c, w, var)
+                w = measured + delta + delta_in
+        limit = (0.5 if both else 0.25) * w
+        ok = (
+            usable
+            & (c > 0)
+            & (c_in > 0)
+            & np.isfinite(delta + delta_in)
+            & (np.abs(delta) < limit)
+            & (np.abs(delta_in) < limit)
+        )
+    return np.where(ok, outer_u - delta, outer_u), np.where(ok, inner_u + delta_in, inner_u)
 
 
 def _peak_offset(c: np.ndarray, c_other: np.ndarray, w: np.ndarray, var: np.ndarray):
@@ -779,6 +798,121 @@ def _peak_offset(c: np.ndarray, c_other: np.ndarray, w: np.ndarray, var: np.ndar
         dh = c * e0 * (1 - delta**2 / var) - c_other * e1 * (1 - (delta - w) ** 2 / var)
         delta = delta - h / dh
     return delta
+
+
+_INNER_CANDIDATES = 8
+"""Rising edges per line and wall offered to the inner wall's path (step 4)."""
+
+_PATH_STEP_PX = 2.0
+"""Change of a wall's thickness between neighbouring lines at which the path's cost of that
+change saturates (step 4), pixels."""
+
+_PATH_SKIP_COST = 0.8
+"""Cost of a line without an inner edge on the path (a candidate of strength 0.2 costs as
+much); entering or leaving such a line costs half a saturated change."""
+
+_WALK_BONUS = 0.3
+"""Cost taken off the rising edge that the walk from the lumen's centre reaches (step 4)."""
+
+_TEXTURE_RATIO = (6.5, 7.5)
+"""Wall-to-lumen contrast over the lumen texture's robust sigma (the median over a stack's
+frames of each frame's median over lines and walls) from which the walk's edge is preferred,
+and at which it is sure (step 4)."""
+
+
+def _take(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return np.take_along_axis(values, idx, axis=-1)
+
+
+def _inner_path(
+    rising: np.ndarray,
+    walk: np.ndarray,
+    outer_u: np.ndarray,
+    mid_u: np.ndarray,
+    line_open: np.ndarray,
+    trust: np.ndarray,
+    s: TrackerSettings,
+) -> np.ndarray:
+    """One wall's inner edge on every line (n, L), as a sample index of ``rising`` (n, L, U)
+    (the rising derivative in the wall's inward coordinate u); -1 where there is none.
+
+    Candidates are the line's ``_INNER_CANDIDATES`` - 1 strongest local maxima of ``rising``
+    between ``outer_u`` + ``min_wall_px`` and the lumen's centre ``mid_u``, and the peak the
+    walk from the centre reaches (``walk``, a sample index, -1: none). The inner wall is one
+    continuous line along the vessel: the edges chosen on all the lines together are the
+    optimal path (dynamic programming, Viterbi) whose cost is each edge's weakness (1 - its
+    strength over the line's strongest; the walk's edge ``_WALK_BONUS`` + 2 ``trust`` less)
+    plus, between neighbouring lines, the change of the wall's thickness (saturating at 1 at
+    ``_PATH_STEP_PX``); a line may have no edge on the path (``_PATH_SKIP_COST``). A rising
+    edge of the lumen's texture is as strong as the wall's on some lines but lies at another
+    thickness on each, so the path leaves it. Frames whose ``trust`` (n,), 0-1, is 1 keep the
+    walk's edges as they are.
+    """
+    unsure = trust < 1
+    if not unsure.all():
+        # Where the walk is sure, it is kept on every line, however ragged the lumen's edge.
+        chosen = walk.copy()
+        if unsure.any():
+            chosen[unsure] = _inner_path(
+                rising[unsure],
+                walk[unsure],
+                outer_u[unsure],
+                mid_u[unsure],
+                line_open[unsure],
+                trust[unsure],
+                s,
+            )
+        return chosen
+    n, n_lines, width = rising.shape
+    u = np.arange(width)
+    peak = np.zeros(rising.shape, bool)
+    peak[..., 1:-1] = (rising[..., 1:-1] >= rising[..., :-2]) & (
+        rising[..., 1:-1] > rising[..., 2:]
+    )
+    with np.errstate(invalid="ignore"):
+        inside = (u >= (outer_u + s.min_wall_px)[..., None]) & (u <= mid_u[..., None])
+    value = np.where(peak & inside & line_open[..., None], rising, 0.0)
+    # The walk's edge is always a candidate (the last one), whatever its strength.
+    walked = np.round(_peak_near(rising, walk, s.inner_refine_px))
+    walked = np.where(walk >= 0, walked, -1).astype(np.intp)
+    np.put_along_axis(value, np.clip(walked, 0, None)[..., None], 0.0, axis=-1)
+    k = min(_INNER_CANDIDATES, width)
+    idx = np.argpartition(-value, k - 2, axis=-1)[..., : k - 1]
+    strength = _take(value, idx)
+    walk_strength = np.where(
+        walked >= 0, _take(rising, np.clip(walked, 0, None)[..., None])[..., 0], 0
+    )
+    idx = np.concatenate([idx, walked[..., None]], axis=-1)
+    strength = np.concatenate(
+        [strength, np.maximum(walk_strength, 1e-9)[..., None] * (walked >= 0)[..., None]], axis=-1
+    )
+    present = strength > 0
+    best = strength.max(axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cost = np.where(present, 1.0 - np.clip(strength / best, 0, 1), np.inf)
+    is_walk = np.zeros(idx.shape, bool)
+    is_walk[..., -1] = True
+    cost -= (_WALK_BONUS + 2.0 * trust[:, None, None]) * is_walk
+    thickness = np.where(present, idx - outer_u[..., None], np.nan)
+    # Viterbi over the lines; state k is the k-th candidate, state K no edge on that line.
+    skip = np.full((n, n_lines, 1), _PATH_SKIP_COST)
+    unary = np.concatenate([cost, skip], axis=-1)
+    total = unary[:, 0]
+    back = np.zeros((n, n_lines, k + 1), np.intp)
+    switch = np.full((n, k + 1, k + 1), 0.5)
+    switch[:, k, k] = 0.0
+    for i in range(1, n_lines):
+        change = np.abs(thickness[:, i - 1, :, None] - thickness[:, i, None, :])
+        switch[:, :k, :k] = np.nan_to_num(np.minimum(change / _PATH_STEP_PX, 1.0), nan=1.0)
+        step = total[:, :, None] + switch
+        back[:, i] = np.argmin(step, axis=1)
+        total = step.min(axis=1) + unary[:, i]
+    state = np.empty((n, n_lines), np.intp)
+    state[:, -1] = np.argmin(total, axis=1)
+    for i in range(n_lines - 1, 0, -1):
+        state[:, i - 1] = _take(back[:, i], state[:, i, None])[:, 0]
+    chosen = _take(np.concatenate([idx, np.full((n, n_lines, 1), -1)], axis=-1), state[..., None])
+    return chosen[..., 0]
 
 
 def _edge_pair(grad: np.ndarray, min_diameter_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -921,13 +1055,15 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     lo_x = np.where(found, outer_low - a0, 0.0)
     hi_x = np.where(found, outer_high - a0, 0.0)
     mid_x = np.round(0.5 * (lo_x + hi_x)).astype(np.intp)
-    crosses, openness = [], []
+    crosses, openness, clarity = [], [], []
     for side, outer_u, mid_u, quarter in (
         (sides[0], u_low, mid_x, (0.25, 0.5)),
         (sides[1], u_high, b1 - 1 - a0 - mid_x, (0.5, 0.75)),
     ):
         samples = np.round(lo_x[..., None] + (hi_x - lo_x)[..., None] * np.linspace(*quarter, 9))
-        lumen = np.median(np.take_along_axis(smooth, samples.astype(np.intp), axis=-1), axis=-1)
+        grey = np.take_along_axis(smooth, samples.astype(np.intp), axis=-1)
+        lumen = np.median(grey, axis=-1)
+        texture = _MAD_TO_SIGMA * np.median(np.abs(grey - lumen[..., None]), axis=-1)
         u = np.arange(side.shape[-1])
         in_wall = (u >= outer_u[..., None]) & (u <= mid_u[..., None])
         wall = np.where(in_wall, side, np.inf).min(axis=-1)
@@ -938,6 +1074,7 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         outside = np.take_along_axis(side, just_out[..., None], axis=-1)[..., 0]
         with np.errstate(invalid="ignore", divide="ignore"):
             openness.append((lumen - wall) / (outside - wall))
+            clarity.append((lumen - wall) / texture)
         start = np.where(found, np.minimum(mid_u, side.shape[-1] - 1), 0)
         stop = np.where(found, np.floor(outer_u + s.min_wall_px), 0).astype(np.intp)
         crosses.append(_first_below(side, start, stop, level))
@@ -946,6 +1083,27 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     with np.errstate(invalid="ignore"):
         line_open = np.minimum(*openness) >= s.closed_lumen_fraction
     crosses = [np.where(line_open, c, -1) for c in crosses]
+    # The inner wall is one continuous line along the vessel: the path of its edges along
+    # the lines that keeps the wall's thickness (dynamic programming).
+    # The walk is sure where the wall's step into the lumen is large against the lumen's
+    # texture (median over the lines and walls, then over the stack); below that, texture
+    # dips cross its level and only the path along the axis tells the wall from them.
+    with np.errstate(invalid="ignore"):
+        clear = _nanmedian_rows(np.concatenate(clarity, axis=1))
+        # The stack's clarity, not each frame's: a contracting thin wall thickens and its
+        # clarity rises while the texture that stops the walk stays.
+        clear = np.full_like(clear, np.nanmedian(clear) if np.isfinite(clear).any() else 0.0)
+        trust = np.clip(
+            (np.nan_to_num(clear) - _TEXTURE_RATIO[0]) / (_TEXTURE_RATIO[1] - _TEXTURE_RATIO[0]),
+            0.0,
+            1.0,
+        )
+    crosses = [
+        _inner_path(-f, c, outer_u, mid_u, line_open, trust, s)
+        for f, c, outer_u, mid_u in zip(
+            falling, crosses, (u_low, u_high), (mid_x, b1 - 1 - a0 - mid_x), strict=True
+        )
+    ]
     # The rising-gradient peak nearest the crossing, at a derivative scale that resolves the
     # step into the lumen from the wall's own brightening towards it: the smallest of
     # edge_sigma_px, edge_sigma_px - 0.25, ..., min_inner_sigma_px not below
@@ -972,14 +1130,14 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
                 rising = -np.flip(_gaussian_span(profiles, sigma, b1 - u1, b1 - u0), -1)
             fine_u = u0 + _peak_near(rising, np.where(finer, cross - u0, -1), s.inner_refine_px)
             inner_u[k] = np.where(finer, fine_u, inner_u[k])
-    inner_low = a0 + inner_u[0]
-    inner_high = b1 - 1 - inner_u[1]
     # A thin wall's two edges lie within the derivative's reach of each other: at
     # edge_sigma_px the inner edge's lobe pulls the outer peak outwards. Such walls (outer
     # edge to the crossing under thin_wall_px) have their outer edge at min_inner_sigma_px.
+    thins = []
     for k, (cross, outer_u) in enumerate(((crosses[0], u_low), (crosses[1], u_high))):
         with np.errstate(invalid="ignore"):
             thin = (cross >= 0) & np.isfinite(outer_u) & (cross - outer_u < s.thin_wall_px)
+        thins.append(thin)
         if not thin.any():
             continue
         near = np.where(thin, np.round(np.nan_to_num(outer_u)), -1).astype(np.intp)
@@ -991,14 +1149,31 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         else:
             fall = np.flip(_gaussian_span(profiles, s.min_inner_sigma_px, b1 - u1, b1 - u0), -1)
             u_high = np.where(thin, u0 + _peak_near(fall, near - u0, 1), u_high)
-    # On the whole profiles (the lobe outside an edge may lie outside the crop), u + offset.
-    u_low, u_high = (
-        _deblend_outer(f, sign, u + off, i + off, s.edge_sigma_px, c + off, s.thin_wall_px) - off
-        for f, sign, u, i, c, off in (
-            (grad, -1.0, u_low, inner_u[0], crosses[0], a0),
-            (np.flip(grad, -1), 1.0, u_high, inner_u[1], crosses[1], width - b1),
-        )
-    )
+    # Under blur each wall's inner edge pulls its outer peak outwards (and a thin wall's
+    # outer edge its inner peak inwards): removed on the whole profiles (the lobe outside an
+    # edge may lie outside the crop), u + offset. Thin walls at their finer scale, both edges;
+    # a thick wall's inner edge is not moved (in the simulated camera the wall brightens
+    # towards the lumen before the step, which the two-step model does not hold).
+    thin_any = any(t.any() for t in thins)
+    fine = _gaussian(profiles, s.min_inner_sigma_px, order=1) if thin_any else None
+    edges_u = []
+    for k, (u, i, c, off) in enumerate(
+        ((u_low, inner_u[0], crosses[0], a0), (u_high, inner_u[1], crosses[1], width - b1))
+    ):
+        sign = -1.0 if k == 0 else 1.0
+        with np.errstate(invalid="ignore"):
+            thick = (c >= 0) & (c - u >= s.thin_wall_px)
+        full = grad if k == 0 else np.flip(grad, -1)
+        u, _ = _deblend(full, sign, u + off, i + off, s.edge_sigma_px, thick)
+        if fine is not None and thins[k].any():
+            full = fine if k == 0 else np.flip(fine, -1)
+            thin_u, thin_i = _deblend(full, sign, u, i + off, s.min_inner_sigma_px, thins[k], True)
+            u, i = thin_u, np.where(thins[k], thin_i - off, i)
+        edges_u.append(u - off)
+        inner_u[k] = i
+    u_low, u_high = edges_u
+    inner_low = a0 + inner_u[0]
+    inner_high = b1 - 1 - inner_u[1]
     outer_low = a0 + u_low
     outer_high = b1 - 1 - u_high
     outer_in, outer_w, outer_spread, n_outer = _robust_trend(
@@ -1089,7 +1264,11 @@ def _finish(per_frame: pd.DataFrame, um_per_px: float, s: TrackerSettings) -> pd
     inner = per_frame["inner_px"].to_numpy(float)
     confidence = per_frame["confidence"].to_numpy(float)
     inner_confidence = per_frame["inner_confidence"].to_numpy(float)
+    # Each wall on its own too: a one-frame jump of the whole vessel, or of one wall that the
+    # other's hides in the diameter, is no motion of the tissue.
+    centre = per_frame["center_px"].to_numpy(float)
     jump = _jumps(outer, s.jump_mad) | _jumps(inner, s.jump_mad)
+    jump |= _jumps(centre - 0.5 * outer, s.jump_mad) | _jumps(centre + 0.5 * outer, s.jump_mad)
     reason = per_frame["inner_missing_reason"].to_numpy(int)
     if s.jumps == "reject":
         reason = np.where(jump & np.isfinite(inner), INNER_JUMP, reason)

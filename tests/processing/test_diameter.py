@@ -251,6 +251,25 @@ def test_single_frame_jump_is_flagged_or_rejected_but_a_contraction_is_not():
     assert (flagged["inner_missing_reason"] == diameter.INNER_MEASURED).all()
 
 
+def test_a_wall_that_jumps_for_one_frame_is_flagged_though_the_diameter_does_not():
+    # Frame 6: both walls 20 px down (the edges found on something else, or a glitch of the
+    # image), the diameter unchanged; a real vessel does not move 20 px and back in a frame.
+    rng = np.random.default_rng(3)
+    top = 180.0 + 0.1 * rng.standard_normal(12)
+    top[6] += 20.0
+    frames = np.stack(
+        [
+            _band_frame([(t, t + 12, 0.55), (t + 12, t + 108, 0.93), (t + 108, t + 120, 0.55)], rng)
+            for t in top
+        ]
+    )
+    table = track_frames(frames, axis="horizontal")
+    assert np.ptp(table["outer_diameter"]) < 0.5
+    assert table["jump"].tolist() == [k == 6 for k in range(12)]
+    rejected = track_frames(frames, axis="horizontal", settings=TrackerSettings(jumps="reject"))
+    assert rejected["outer_diameter"].isna().tolist() == [k == 6 for k in range(12)]
+
+
 def test_optional_running_median():
     outer_um = np.full(9, 500.0)
     outer_um[4] = 540.0
@@ -545,26 +564,51 @@ def test_bad_arguments():
 
 
 FAMILY_SEEDS = (0, 1)
-THIN_WALL_LIMITS = {"outer_rms_px": 0.9, "outer_worst_px": 1.2}
-"""What the tracker reaches on thin (2-4 px) low-contrast walls, short of the issue's
-acceptance (outer 0.5 px RMS; inner 1 px RMS is not reached at all: the inner edge is lost
-in the lumen texture, tens of px off): the wall's two edges lie within the blur of each
-other. docs/diameter.md, "Distractor family", gives the figures."""
 
 
 @pytest.mark.parametrize("seed", FAMILY_SEEDS)
 @pytest.mark.parametrize("kind", scenes.KINDS)
 def test_distractor_family_meets_the_acceptance(kind, seed):
     # A line 3-150 px outside a wall at 0-40 degrees, bubbles on the wall, a cannula and its
-    # tie at one end, halo rings, vignetting, fast contractions, defocus, noise, 12/16 bits.
+    # tie at one end, halo rings, vignetting, fast contractions, defocus, noise, 12/16 bits,
+    # thin (2-4 px) low-contrast walls.
     scene = scenes.render(kind, seed, n_frames=12)
     errors = scenes.errors(scene, track_frames(scene.frames, axis=scene.axis))
     limits = {"outer_rms_px": 0.5, "outer_worst_px": 2.0, "inner_rms_px": 1.0}
-    if kind == "thin_wall":
-        limits = THIN_WALL_LIMITS
     assert errors["inner_coverage"] >= 0.98
     for name, limit in limits.items():
         assert errors[name] <= limit, (name, errors)
+
+
+def _thin_wall_errors(seeds, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Outer and inner errors (px) of every frame of the thin-wall scenes of ``seeds``."""
+    outer, inner = [], []
+    for seed in seeds:
+        scene = scenes.render("thin_wall", seed, n_frames=n_frames)
+        table = track_frames(scene.frames, axis=scene.axis)
+        outer.append(table["outer_diameter"].to_numpy() - scene.outer_px)
+        inner.append(table["inner_diameter"].to_numpy() - scene.inner_px)
+    return np.concatenate(outer), np.concatenate(inner)
+
+
+def test_thin_wall_inner_edge_follows_the_wall_along_the_axis():
+    # A 2-4 px wall only 6-12 % darker than a coarsely textured lumen: walking out from the
+    # centre stops on a dark speck of the texture on most lines (the inner diameter was
+    # 30-200 px too small); the path of the wall's edges along the axis keeps to the wall.
+    _, inner = _thin_wall_errors((0, 2), n_frames=8)
+    assert np.isfinite(inner).all()
+    assert _rms(inner) <= 1.0
+
+
+@pytest.mark.slow
+def test_thin_wall_inner_edge_found_along_the_axis():
+    # Ten scenes (120 frames): before the path along the axis no frame had its inner
+    # diameter within 1 px and 73 % their outer one. What is reached now (docs/diameter.md;
+    # seeds 5 and 9 lose frames in step 2, seed 3 is 0.8 px wide).
+    outer, inner = _thin_wall_errors(range(10), n_frames=12)
+    with np.errstate(invalid="ignore"):
+        assert np.mean(np.abs(outer) <= 1.0) >= 0.85
+        assert np.mean(np.abs(inner) <= 1.0) >= 0.75
 
 
 PARALLEL_SEEDS = tuple(range(2, 10))
