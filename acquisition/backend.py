@@ -11,7 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -94,3 +94,62 @@ class Backend(ABC):
         """Device events since the last call (status lines, missed deadlines): (host time s,
         kind, message, extra fields), for the run's events.jsonl."""
         return []
+
+
+class ForwardingBackend(Backend):
+    """A backend that wraps ``inner`` and forwards everything to it; subclasses override
+    what they change (``elps.acquisition.control.delay.CommandDelay``,
+    ``elps.acquisition.zeroing.ZeroingBackend``)."""
+
+    def __init__(self, inner: Backend) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.truth_columns: Sequence[Column] = inner.truth_columns
+        self.frame_truth_columns: Sequence[Column] = inner.frame_truth_columns
+
+    def __getattr__(self, name: str) -> Any:
+        # what a particular backend adds (take_frame_truth, host_clock_s, vessel, ...)
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    @property
+    def pacing(self) -> str | None:  # type: ignore[override]
+        """The inner backend's pacing."""
+        return self.inner.pacing
+
+    def open(self) -> RigReading:
+        """The inner backend's first reading."""
+        return self.inner.open()
+
+    def step(self, drive_V: np.ndarray, valve_on: bool) -> RigReading:
+        """The inner backend's next reading."""
+        return self.inner.step(drive_V, valve_on)
+
+    def host_time_s(self) -> float:
+        """The inner backend's host time."""
+        return self.inner.host_time_s()
+
+    def safe_state(self) -> None:
+        """The inner backend's safe state."""
+        self.inner.safe_state()
+
+    def close(self) -> None:
+        """Close the inner backend."""
+        self.inner.close()
+
+    def truth_row(self) -> list[float] | None:
+        """The inner backend's truth record."""
+        return self.inner.truth_row()
+
+    def truth_from_raw(self, raw: np.ndarray) -> np.ndarray:
+        """The inner backend's truth columns."""
+        return self.inner.truth_from_raw(raw)
+
+    def take_frames(self) -> list[tuple[CameraFrame, float]]:
+        """The inner backend's frames."""
+        return self.inner.take_frames()
+
+    def take_events(self) -> list[tuple[float, str, str, dict]]:
+        """The inner backend's events."""
+        return self.inner.take_events()

@@ -8,7 +8,12 @@ recovery time, from the toggle until |e - e0| stays within 0.1 cmH2O and within 
 Reported: the largest peak, the mean peak and the largest recovery times over the run's
 toggles, and the RMS error outside the transients (bench_tracking's 0.5 s after a toggle).
 
+With ``--feedforward``, each law runs wrapped in the valve-switch feedforward
+(``elps.acquisition.control.valve_switch``: designed on the rig's switching physics, added to
+the law's commands around each predicted toggle; not wired into runs yet).
+
     python benchmarks/bench_valve.py [--protocols fig4_triad ...] [--kinds offset_free ...]
+        [--feedforward] [--seed N]
 """
 
 from __future__ import annotations
@@ -26,18 +31,35 @@ from bench_tracking import tracking_errors  # noqa: E402
 
 import elps  # noqa: E402
 from elps.acquisition import session  # noqa: E402
+from elps.acquisition.control.valve_switch import (  # noqa: E402
+    SwitchCompensated,
+    design_switch_feedforward,
+)
 
 BEFORE_S = 0.1
 AFTER_S = 0.5
 
 
-def run(name: str, kind: str) -> Path:
-    """Acquire the shipped protocol ``name`` with ``kind`` on the simulated rig, no camera."""
+def run(name: str, kind: str, feedforward: bool = False, seed: int | None = None) -> Path:
+    """Acquire the shipped protocol ``name`` with ``kind`` on the simulated rig, no camera;
+    with ``feedforward``, the law wrapped in ``SwitchCompensated``; ``seed`` as --seed."""
     protocol = protocol_variant(
         name, camera={"enabled": False}, controller={"model": "reference", "kind": kind}
     )
     out = Path(tempfile.mkdtemp(prefix="elps-valve-")) / "run"
-    session.acquire(protocol, out, progress=False)
+    original = session.build_controller
+
+    def compensated(kind, design, cfg, delay=0, rig=None, hardware=False):
+        law = original(kind, design, cfg, delay, rig, hardware)
+        ff = design_switch_feedforward(rig, design.model.Ts)
+        return SwitchCompensated(law, ff, rig.valve_toggle_mm, rig.servo_gain_mm_s_per_V)
+
+    if feedforward:
+        session.build_controller = compensated
+    try:
+        session.acquire(protocol, out, progress=False, seed=seed)
+    finally:
+        session.build_controller = original
     return out
 
 
@@ -70,6 +92,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--protocols", nargs="+", default=["fig4_triad"])
     parser.add_argument("--kinds", nargs="+", default=["offset_free"])
+    parser.add_argument("--feedforward", action="store_true")
+    parser.add_argument("--seed", type=int, default=None)
     args = parser.parse_args()
     print(
         "| protocol | law | toggles | dP spike max | mean | back within 0.1 "
@@ -78,10 +102,11 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name in args.protocols:
         for kind in args.kinds:
-            ds = elps.open_run(run(name, kind))
+            ds = elps.open_run(run(name, kind, args.feedforward, args.seed))
             s, e = spikes(ds), tracking_errors(ds)
             print(
-                f"| {name} | {kind} | {s['toggles']} | {s['peak_max']:.3f} | "
+                f"| {name} | {kind}{' + feedforward' * args.feedforward} | {s['toggles']} | "
+                f"{s['peak_max']:.3f} | "
                 f"{s['peak_mean']:.3f} | {s['recover_01_s']:.3f} s | {s['recover_005_s']:.3f} s | "
                 f"{e['dP_rms_quiet']:.4f} / {e['Pavg_rms_quiet']:.4f} |",
                 flush=True,

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import daqp
@@ -109,20 +110,34 @@ class ConstrainedQP:
     ) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) of [z; A z] for this estimate, last command (V, plant order), command
         in flight (V, drive order) and stage positions (mm)."""
-        shift = self.Bx @ xa + self.Bu @ u_prev + self.Bv @ v_flight + self.Bs @ x_stage_mm
+        shift = self._B_shift.dot(np.concatenate((xa, u_prev, v_flight, x_stage_mm)))
         n_z = self.P.shape[0]
         lower, upper = self.lower0.copy(), self.upper0.copy()
-        rows = slice(n_z, None)
-        lower[rows] = np.where(lower[rows] <= -INF, -INF, lower[rows] + shift)
-        upper[rows] = np.where(upper[rows] >= INF, INF, upper[rows] + shift)
-        # rows that must admit A z = 0 (a stage past its limit may stop there)
-        lower[rows] = np.where(self.holds_zero, np.minimum(lower[rows], 0.0), lower[rows])
-        upper[rows] = np.where(self.holds_zero, np.maximum(upper[rows], 0.0), upper[rows])
+        for bound, infinite, value, limit in (
+            (lower, self._infinite[0], -INF, np.minimum),
+            (upper, self._infinite[1], INF, np.maximum),
+        ):
+            rows = bound[n_z:]
+            rows += shift
+            rows[infinite] = value  # a one-sided row stays one-sided
+            # rows that must admit A z = 0 (a stage past its limit may stop there)
+            limit(rows, 0.0, out=rows, where=self.holds_zero)
         return lower, upper
+
+    @cached_property
+    def _B_shift(self) -> np.ndarray:
+        """[Bx Bu Bv Bs]: one product per tick for the rows' shift."""
+        return np.hstack([self.Bx, self.Bu, self.Bv, self.Bs])
+
+    @cached_property
+    def _infinite(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of A without a lower, resp. upper bound."""
+        n_z = self.P.shape[0]
+        return self.lower0[n_z:] <= -INF, self.upper0[n_z:] >= INF
 
     def linear_cost(self, Yd: np.ndarray, xa: np.ndarray) -> np.ndarray:
         """q (nz,) for references ``Yd`` (Hp p,) and estimate ``xa``."""
-        return self.q0 + self.qy @ Yd - self.qx @ xa
+        return self.q0 + self.qy.dot(Yd) - self.qx.dot(xa)
 
 
 def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:

@@ -14,13 +14,10 @@ link's timing in-process (``acquire(..., command_delay_ticks=1)`` on the sim bac
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 
-from elps.acquisition.backend import Backend, CameraFrame, RigReading
+from elps.acquisition.backend import Backend, ForwardingBackend, RigReading
 from elps.acquisition.control.mpc import MPCController
-from elps.rundir import Column
 
 
 class DelayCompensatedMPC:
@@ -59,15 +56,12 @@ class DelayCompensatedMPC:
         return u
 
 
-class CommandDelay(Backend):
+class CommandDelay(ForwardingBackend):
     """``inner`` with each command applied one tick after it was given (0 V and the valve
     released before the first one). Everything else is forwarded."""
 
     def __init__(self, inner: Backend) -> None:
-        self.inner = inner
-        self.name = inner.name
-        self.truth_columns: Sequence[Column] = inner.truth_columns
-        self.frame_truth_columns: Sequence[Column] = inner.frame_truth_columns
+        super().__init__(inner)
         self._pending: tuple[np.ndarray, bool] = (np.zeros(2), False)
 
     def open(self) -> RigReading:
@@ -80,31 +74,7 @@ class CommandDelay(Backend):
         applied, self._pending = self._pending, (np.array(drive_V, float), bool(valve_on))
         return self.inner.step(*applied)
 
-    def host_time_s(self) -> float:
-        """The inner backend's host time."""
-        return self.inner.host_time_s()
-
     def safe_state(self) -> None:
         """Drop the pending command (0 V, valve released) and make the inner rig safe."""
         self._pending = (np.zeros(2), False)
         self.inner.safe_state()
-
-    def close(self) -> None:
-        """Close the inner backend."""
-        self.inner.close()
-
-    def truth_row(self) -> list[float] | None:
-        """The inner backend's truth record."""
-        return self.inner.truth_row()
-
-    def truth_from_raw(self, raw: np.ndarray) -> np.ndarray:
-        """The inner backend's truth columns."""
-        return self.inner.truth_from_raw(raw)
-
-    def take_frames(self) -> list[tuple[CameraFrame, float]]:
-        """The inner backend's frames."""
-        return self.inner.take_frames()
-
-    def take_frame_truth(self) -> list[np.ndarray]:
-        """The inner backend's frame truth (simulated camera)."""
-        return self.inner.take_frame_truth()

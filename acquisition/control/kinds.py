@@ -17,6 +17,7 @@ covariances mean the same thing for every kind.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict
 from typing import Any
 
@@ -30,10 +31,34 @@ from elps.errors import InputError
 KINDS = ("paper", "offset_free", "constrained")
 
 
-def resolve_kind(cfg: ControllerConfig, board_mpc: bool) -> str:
+def resolve_kind(
+    cfg: ControllerConfig, board_mpc: bool, loaded: Any = None, source: str = "controller.gains"
+) -> str:
     """The kind a run uses: ``cfg.kind``, with 'auto' resolved; ``board_mpc`` is True when the
-    law runs on the original firmware (uno32, mode c), which runs only the paper's law."""
+    law runs on the original firmware (uno32, mode c), which runs only the paper's law.
+
+    ``loaded``: the design (``control.design.Design``) read from the protocol's
+    ``controller.gains`` (``source``, for the messages), whose kind rules: 'auto' takes it and
+    any other kind that differs from it is refused, since the file's gains, observer and
+    disturbance model were designed for the file's kind.
+    """
     kind = cfg.kind
+    if loaded is not None:
+        if kind not in ("auto", loaded.kind):
+            raise InputError(
+                f"controller.kind: {kind!r}, but {source} holds a design of kind "
+                f"{loaded.kind!r} (the file's kind rules); set controller.kind: {loaded.kind} "
+                f"(or auto), or redesign with elps-design --kind {kind}"
+            )
+        kind = loaded.kind
+        if board_mpc and kind != "paper":
+            raise InputError(
+                f"{source} holds a design of kind {kind!r}, but the uno32 backend in "
+                "mode c runs the paper's law compiled into the board's firmware; use a paper "
+                "design there (elps-design --kind paper), or run the host-side modes "
+                "(--uno32-mode i|d) or the link backend"
+            )
+        return kind
     if kind == "auto":
         return "paper" if board_mpc else "offset_free"
     if board_mpc and kind != "paper":
@@ -43,6 +68,31 @@ def resolve_kind(cfg: ControllerConfig, board_mpc: bool) -> str:
             "or run the host-side modes (--uno32-mode i|d) or the link backend"
         )
     return kind
+
+
+def run_settings(
+    cfg: ControllerConfig, loaded: Any = None, source: str = "controller.gains"
+) -> ControllerConfig:
+    """The controller section a run's controller is built from: ``cfg``, with the disturbance
+    model of the design ``loaded`` from ``controller.gains`` (``source``) when that design is
+    not the paper law. A disturbance setting the protocol gives explicitly and that differs
+    from the file's is refused (the file's observer was designed for its own)."""
+    if loaded is None or loaded.kind == "paper":
+        return cfg
+    for key, value in (
+        ("disturbance", loaded.disturbance),
+        ("disturbance_Qn", loaded.disturbance_Qn),
+    ):
+        given = getattr(cfg, key)
+        same = given == value if isinstance(value, str) else math.isclose(given, value)
+        if key in cfg.model_fields_set and not same:
+            raise InputError(
+                f"controller.{key}: {given!r}, but {source} was designed with {key} = "
+                f"{value!r}; leave controller.{key} out (the file's rules) or redesign with it"
+            )
+    return cfg.model_copy(
+        update={"disturbance": loaded.disturbance, "disturbance_Qn": loaded.disturbance_Qn}
+    )
 
 
 def limits(cfg: ControllerConfig, rig: RigConfig, loop_rate_hz: float, hardware: bool) -> Limits:
@@ -93,4 +143,11 @@ def controller_metadata(kind: str, controller: Any) -> dict[str, Any]:
     return {"kind": kind}
 
 
-__all__ = ["KINDS", "build_controller", "controller_metadata", "limits", "resolve_kind"]
+__all__ = [
+    "KINDS",
+    "build_controller",
+    "controller_metadata",
+    "limits",
+    "resolve_kind",
+    "run_settings",
+]

@@ -118,7 +118,7 @@ class StateSpaceModel(ModelDimensions):
         poles = self.poles()
         if np.any((np.abs(poles.imag) < 1e-12) & (poles.real <= 0)):
             raise InputError("G has a pole on the non-positive real axis: no exact ZOH inverse")
-        L = scipy.linalg.logm(M)
+        L = principal_log(M)
         L = np.real_if_close(L, tol=1e6).real / self.Ts
         return L[:n, :n], L[:n, n:]
 
@@ -167,6 +167,28 @@ class StateSpaceModel(ModelDimensions):
         N = int(round(duration_s / self.Ts)) + 1
         y, _ = self.simulate(np.tile(np.asarray(u_step, float), (N, 1)))
         return np.arange(N) * self.Ts, y
+
+
+def principal_log(M: np.ndarray) -> np.ndarray:
+    """The principal logarithm of the real square matrix ``M``, as ``scipy.linalg.logm``.
+
+    By eigendecomposition, M = V diag(w) V^-1 and log M = V diag(log w) V^-1, when the
+    eigenvector basis is well conditioned (cond V < 1e4, so that the result is accurate to
+    about 1e-12) and reproduces M (residual of M V = V diag(w) within 1e-13 of M); else by
+    ``scipy.linalg.logm``, which costs about 0.1 s for the 8 x 8 matrix of a 6th-order model
+    (a thousand times the eigendecomposition), paid by every run that resamples its model.
+    """
+    w, V = np.linalg.eig(M)
+    scale = max(1.0, float(np.abs(M).max()))
+    if (
+        np.all(np.abs(w) > 0)
+        and np.linalg.cond(V) < 1e4
+        and np.abs(M @ V - V * w).max() <= 1e-13 * scale
+    ):
+        L = (V * np.log(w.astype(complex))) @ np.linalg.inv(V)
+        if np.abs(L.imag).max() <= 1e-10 * max(1.0, float(np.abs(L.real).max())):
+            return np.ascontiguousarray(L.real)
+    return scipy.linalg.logm(M)
 
 
 def zoh(A: np.ndarray, B: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:

@@ -237,41 +237,69 @@ class MovingAverage:
     The firmware filters p1 and p2 (cmH2O) with n_samples = 7. While fewer than n_samples
     samples have arrived, the average is over those that have. ``fill`` primes the history
     with one value, as the firmware does with the first pressure reading before its loop.
+    The ring is plain Python floats: for two channels, once per control tick, that is a third
+    of the cost of the same arithmetic on small NumPy arrays.
     """
 
     def __init__(self, n_samples: int, n_channels: int) -> None:
         for name, value in (("n_samples", n_samples), ("n_channels", n_channels)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise InputError(f"{name}: expected a positive integer, got {value!r}")
-        self._buffer = np.zeros((int(n_samples), int(n_channels)))
-        self._sum = np.zeros(int(n_channels))
+        self._n = int(n_samples)
+        self._channels = int(n_channels)
+        self._buffer = [[0.0] * self._channels for _ in range(self._n)]
+        self._sum = [0.0] * self._channels
         self._count = 0
         self._next = 0
 
     def fill(self, sample: Any) -> None:
         """Set the whole history to ``sample`` (n_channels,)."""
-        self._buffer[:] = self._check(sample)
-        self._sum = self._buffer.sum(axis=0)
-        self._count = self._buffer.shape[0]
+        values = self._check(sample)
+        self._buffer = [list(values) for _ in range(self._n)]
+        self._sum = self._column_sums()
+        self._count = self._n
         self._next = 0
 
     def __call__(self, sample: Any) -> np.ndarray:
         """Push ``sample`` (n_channels,) and return the current average (n_channels,)."""
-        sample = self._check(sample)
-        # running sum, recomputed once per lap of the ring so rounding cannot accumulate
-        self._sum += sample - self._buffer[self._next]
-        self._buffer[self._next] = sample
-        self._next = (self._next + 1) % self._buffer.shape[0]
-        if self._next == 0:
-            self._sum[:] = self._buffer.sum(axis=0)
-        self._count = min(self._count + 1, self._buffer.shape[0])
-        return self._sum / self._count
+        values = self._check(sample)
+        old = self._buffer[self._next]
+        self._buffer[self._next] = values
+        self._sum = [s + (v - o) for s, v, o in zip(self._sum, values, old, strict=True)]
+        self._next += 1
+        if self._next == self._n:
+            # running sum, recomputed once per lap of the ring so rounding cannot accumulate
+            self._next = 0
+            self._sum = self._column_sums()
+        if self._count < self._n:
+            self._count += 1
+        count = self._count
+        return np.array([s / count for s in self._sum])
 
-    def _check(self, sample: Any) -> np.ndarray:
-        sample = np.asarray(sample, dtype=float)
-        if sample.shape != self._buffer.shape[1:]:
-            raise InputError(f"sample: expected shape {self._buffer.shape[1:]}, got {sample.shape}")
-        return sample
+    def _column_sums(self) -> list[float]:
+        return [sum(column) for column in zip(*self._buffer, strict=True)]
+
+    def _check(self, sample: Any) -> list[float]:
+        values = sample.tolist() if isinstance(sample, np.ndarray) else sample
+        if isinstance(values, list | tuple) and len(values) == self._channels:
+            try:
+                return [float(v) for v in values]
+            except (TypeError, ValueError):
+                pass
+        try:
+            shape = np.shape(sample)
+        except ValueError:  # ragged
+            shape = "ragged"
+        raise InputError(f"sample: expected shape ({self._channels},), got {shape}")
+
+
+def clamped(u: np.ndarray, limit_V: float) -> np.ndarray:
+    """``u`` (V) clamped to +-``limit_V``: ``u`` itself when inside (the usual case, checked
+    in Python: cheaper than two ufuncs on two values), else a new array (NaN stays NaN)."""
+    for v in u.tolist():
+        if not -limit_V <= v <= limit_V:
+            return np.minimum(np.maximum(u, -limit_V), limit_V)
+    return u
 
 
 class MPCController:
@@ -307,7 +335,14 @@ class MPCController:
         self._fixed_point = np.eye(model.n) - self._G_minus_LC
         self._Yd_shape = (gains.Hp, model.p)
         self._y_shape = (model.p,)
-        self._x = np.zeros(model.n)
+        # Per tick, one buffer z = [Yd; x~; y] and two products: u = F z and, while u is not
+        # clamped, x~' = M z (Eq. 8 with Eq. 7 substituted); Python's call overhead, not the
+        # arithmetic, is the cost of a tick at these sizes.
+        n_Yd, p = gains.Hp * model.p, model.p
+        self._z = np.zeros(n_Yd + model.n + p)
+        self._x = self._z[n_Yd : n_Yd + model.n]  # the estimate lives in the buffer
+        self._F = np.hstack([self._K1, -self._K1Kca, np.zeros((model.m, p))])
+        self._M = np.hstack([self._H @ self._K1, self._G_minus_LC - self._H @ self._K1Kca, self.L])
         self._x_view = self._x.view()
         self._x_view.flags.writeable = False
 
@@ -319,7 +354,7 @@ class MPCController:
     @property
     def y_hat(self) -> np.ndarray:
         """Estimated outputs C x~ (p,) = [dP, Pavg] in cmH2O."""
-        return self._C @ self._x
+        return self._C.dot(self._x)
 
     def initialize(self, y: Any) -> np.ndarray:
         """Set x~ to the observer's fixed point for constant outputs ``y`` and u = 0.
@@ -348,9 +383,15 @@ class MPCController:
         Yd = np.asarray(Yd, dtype=float)
         if Yd.shape != self._Yd_shape:
             raise InputError(f"Yd: expected shape {self._Yd_shape}, got {Yd.shape}")
-        u = self._K1.dot(Yd.ravel()) - self._K1Kca.dot(self._x)
-        u = np.minimum(np.maximum(u, -self.u_limit_V), self.u_limit_V)
-        self._advance(u, y)
+        z = self._z
+        z[: Yd.size] = Yd.ravel()
+        z[-y.size :] = y
+        u_free = self._F.dot(z)
+        u = clamped(u_free, self.u_limit_V)
+        if u is u_free:
+            self._x[:] = self._M.dot(z)
+        else:
+            self._advance(u, y)
         return u
 
     def observe(self, u: Any, y: Any) -> np.ndarray:
@@ -380,6 +421,7 @@ __all__ = [
     "MPCGains",
     "MovingAverage",
     "authors_weights",
+    "clamped",
     "design_authors",
     "design_mpc",
     "kalman_predictor_gain",

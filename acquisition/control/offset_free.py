@@ -48,7 +48,7 @@ import numpy as np
 import scipy.linalg
 
 from elps.acquisition.control.model import StateSpaceModel
-from elps.acquisition.control.mpc import MPCGains, design_mpc
+from elps.acquisition.control.mpc import MPCGains, clamped, design_mpc
 from elps.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -327,9 +327,19 @@ class OffsetFreeMPC:
         self._L = design.L
         self._A_minus_LC = design.A - design.L @ design.Ca
         self._fixed_point = np.eye(design.A.shape[0]) - self._A_minus_LC
-        self._Yd_size = design.Fy.shape[1]
-        self._p = design.Ca.shape[0]
-        self._x = np.zeros(design.A.shape[0])
+        self._Yd_size = n_Yd = design.Fy.shape[1]
+        self._p = p = design.Ca.shape[0]
+        n_xa = design.A.shape[0]
+        # per tick, one buffer z = [Yd; x~a; y] and two products (``mpc.MPCController``)
+        self._z = np.zeros(n_Yd + n_xa + p)
+        self._x = self._z[n_Yd : n_Yd + n_xa]  # the estimate lives in the buffer
+        self._F = np.hstack([design.Fy, -design.Fx, np.zeros((design.Fy.shape[0], p))])
+        self._M = np.hstack(
+            [design.B @ design.Fy, self._A_minus_LC - design.B @ design.Fx, self._L]
+        )
+        # the explicit law; a subclass with its own move (the constrained MPC) runs step's
+        # general path
+        self._explicit = type(self)._move is OffsetFreeMPC._move
         self._u_prev = np.zeros(design.B.shape[1])  # the last command (in flight with delay)
 
     @property
@@ -345,7 +355,7 @@ class OffsetFreeMPC:
     @property
     def y_hat(self) -> np.ndarray:
         """Estimated outputs C x~ + Cd d~ (p,) = [dP, Pavg] in cmH2O."""
-        return self._Ca @ self._x
+        return self._Ca.dot(self._x)
 
     def initialize(self, y: Any) -> np.ndarray:
         """Set [x~; d~] to the observer's fixed point for constant outputs ``y`` and u = 0, as
@@ -366,9 +376,21 @@ class OffsetFreeMPC:
                 f"Yd: expected shape ({self._Yd_size // self._p}, {self._p}), got {Yd.shape}"
             )
         x = self._x
+        if self._explicit and not self.command_delay_ticks:
+            z = self._z
+            z[: self._Yd_size] = Yd
+            z[-self._p :] = y
+            u_free = self._F.dot(z)
+            u = clamped(u_free, self.u_limit_V)
+            if u is u_free:
+                x[:] = self._M.dot(z)
+            else:
+                x[:] = self._A_minus_LC.dot(x) + self._B.dot(u) + self._L.dot(y)
+            self._u_prev = u
+            return u
         if self.command_delay_ticks:
             x[:] = self._A_minus_LC.dot(x) + self._B.dot(self._u_prev) + self._L.dot(y)
-        u = np.minimum(np.maximum(self._move(Yd, x), -self.u_limit_V), self.u_limit_V)
+        u = clamped(self._move(Yd, x), self.u_limit_V)
         if not self.command_delay_ticks:
             x[:] = self._A_minus_LC.dot(x) + self._B.dot(u) + self._L.dot(y)
         self._u_prev = u

@@ -159,11 +159,29 @@ class SimRig:
         self.tick_s = tick_s
         self.rng = rng
         self.R0 = 2 * cfg.pipette_resistance_Pa_s_per_m3 + vessel_resistance_Pa_s_per_m3
-        self._discrete = {
-            valve: zoh(*continuous_matrices(cfg, valve, self.R0), tick_s)
+        # one tick is one product [G H] [state; inputs] on a buffer that holds both (the
+        # state a view of it): a third of the cost of G state + H inputs at this size
+        self._transition = {
+            valve: np.hstack(zoh(*continuous_matrices(cfg, valve, self.R0), tick_s))
             for valve in (VALVE_OFF, VALVE_ON, VALVE_SWITCHING)
         }
-        self.state = np.zeros(N_STATES)
+        self._buffer = np.zeros(N_STATES + N_INPUTS)
+        self._state = self._buffer[:N_STATES]
+        self._inv_R0 = 1.0 / self.R0
+        self._linear_servo = not (cfg.stiction_mm_s > 0 or cfg.cogging_fraction > 0)
+        # constants of ``read`` and ``device_time_s``, computed as they were per tick
+        r = cfg.sensor_range_psi
+        self._range_psi, self._span_psi = r, 2 * r
+        self._sensor_offsets = tuple(
+            zip(cfg.sensor_offset_cmH2O, cfg.sensor_drift_cmH2O_per_s, strict=True)
+        )
+        self._counts_to_cmH2O = (
+            (2 * r) / 0.8 * CMH2O_PER_PSI / HSC_COUNTS,
+            0.1 * HSC_COUNTS,
+            r * CMH2O_PER_PSI,
+        )
+        self._encoder_m = cfg.encoder_resolution_um * M_PER_UM
+        self._device_clock = (cfg.device_clock_offset_s, 1 + cfg.device_clock_drift_ppm * 1e-6)
         self.valve_on = False
         self._switch_ticks_left = 0
         self._switch_ticks = int(round(cfg.valve_switch_time_s / tick_s))
@@ -172,6 +190,16 @@ class SimRig:
         self._dac_step_V = 2 * cfg.dac_range_V / 2**cfg.dac_bits
         self._noise_block: list[list[float]] = []
         self._noise_next = 0
+
+    @property
+    def state(self) -> np.ndarray:
+        """The state vector (``N_STATES``,), SI units, in the layout of the module constants;
+        updated in place each tick (assigning copies into it)."""
+        return self._state
+
+    @state.setter
+    def state(self, value: np.ndarray) -> None:
+        self._state[:] = value
 
     def dac(self, u_V: np.ndarray) -> list[float]:
         """Voltages as the 16-bit bipolar DAC produces them (quantised, clipped to range)."""
@@ -213,12 +241,16 @@ class SimRig:
             self._switch_ticks_left -= 1
         else:
             config = VALVE_ON if self.valve_on else VALVE_OFF
-        G, H = self._discrete[config]
-        state = self.state
-        v1, v2 = self.commanded_speed_m_s(drive_V)
-        correction = (state[P1] - state[P2]) * (1.0 / path_resistance_Pa_s_per_m3 - 1.0 / self.R0)
-        u = np.array((v1, v2, vessel_rate_m3_s, correction))
-        self.state = G.dot(state) + H.dot(u)
+        state = self._state
+        if self._linear_servo:
+            k1, k2 = self._k_m_s_per_V
+            v1, v2 = k1 * drive_V[0], k2 * drive_V[1]
+        else:
+            v1, v2 = self.commanded_speed_m_s(drive_V)
+        correction = (state[P1] - state[P2]) * (1.0 / path_resistance_Pa_s_per_m3 - self._inv_R0)
+        buffer = self._buffer
+        buffer[N_STATES:] = (v1, v2, vessel_rate_m3_s, correction)
+        state[:] = self._transition[config].dot(buffer)
         self.tick += 1
 
     @property
@@ -228,17 +260,18 @@ class SimRig:
 
     def true_pressures_cmH2O(self) -> tuple[float, float]:
         """Side pressures P1, P2 (cmH2O), noise-free."""
-        return float(self.state[P1]) / PA_PER_CMH2O, float(self.state[P2]) / PA_PER_CMH2O
+        state = self._state
+        return float(state[P1]) / PA_PER_CMH2O, float(state[P2]) / PA_PER_CMH2O
 
     def path_flow_m3_s(self, path_resistance_Pa_s_per_m3: float) -> float:
         """Mean flow through pipettes and vessel from side 1 to side 2 (m^3/s)."""
-        return float((self.state[P1] - self.state[P2]) / path_resistance_Pa_s_per_m3)
+        state = self._state
+        return float((state[P1] - state[P2]) / path_resistance_Pa_s_per_m3)
 
     def device_time_s(self, true_time_s: float) -> float:
         """The device clock (offset and drift against true time), in whole microseconds."""
-        cfg = self.cfg
-        t = cfg.device_clock_offset_s + (1 + cfg.device_clock_drift_ppm * 1e-6) * true_time_s
-        return round(t * 1e6) * 1e-6
+        offset_s, rate = self._device_clock
+        return round((offset_s + rate * true_time_s) * 1e6) * 1e-6
 
     def _noise(self) -> tuple[float, float]:
         """Sensor noise (counts) for both sensors, drawn in blocks for speed."""
@@ -254,24 +287,27 @@ class SimRig:
     def read(self, true_time_s: float) -> RigReading:
         """Sample sensors and encoders as the firmware reports them.
 
-        Each sensor's analogue output (true pressure plus offset, through the HSC transfer
-        function, plus noise in counts) is quantised to 14 bits and converted back to cmH2O
-        with the firmware's formula; positions are quantised to the encoder resolution.
+        Each sensor's analogue output (true pressure plus offset, the offset drifting by
+        ``sensor_drift_cmH2O_per_s`` of true time, through the HSC transfer function, plus
+        noise in counts) is quantised to 14 bits and converted back to cmH2O with the
+        firmware's formula; positions are quantised to the encoder resolution.
         """
-        cfg = self.cfg
-        state = self.state.tolist()
-        r = cfg.sensor_range_psi
-        counts = []
-        for p_Pa, offset, noise in zip(
-            (state[P1], state[P2]), cfg.sensor_offset_cmH2O, self._noise(), strict=True
-        ):
-            psi = (p_Pa / PA_PER_CMH2O + offset) / CMH2O_PER_PSI
-            c = round((0.1 + 0.8 * (psi + r) / (2 * r)) * HSC_COUNTS + noise)
-            counts.append(min(HSC_COUNTS, max(0, c)))
-        to_cm = (2 * r) / 0.8 * CMH2O_PER_PSI / HSC_COUNTS
-        p1 = (counts[0] - 0.1 * HSC_COUNTS) * to_cm - r * CMH2O_PER_PSI
-        p2 = (counts[1] - 0.1 * HSC_COUNTS) * to_cm - r * CMH2O_PER_PSI
-        res_m = cfg.encoder_resolution_um * M_PER_UM
+        state = self._state.tolist()
+        r, two_r, t = self._range_psi, self._span_psi, true_time_s
+        psi = [
+            (p_Pa / PA_PER_CMH2O + offset + drift * t) / CMH2O_PER_PSI
+            for p_Pa, (offset, drift) in zip(
+                (state[P1], state[P2]), self._sensor_offsets, strict=True
+            )
+        ]
+        counts = [
+            min(HSC_COUNTS, max(0, round((0.1 + 0.8 * (v + r) / two_r) * HSC_COUNTS + noise)))
+            for v, noise in zip(psi, self._noise(), strict=True)
+        ]
+        to_cm, zero_counts, zero_cmH2O = self._counts_to_cmH2O
+        p1 = (counts[0] - zero_counts) * to_cm - zero_cmH2O
+        p2 = (counts[1] - zero_counts) * to_cm - zero_cmH2O
+        res_m = self._encoder_m
         return RigReading(
             device_time_s=self.device_time_s(true_time_s),
             x1_mm=round(state[X1] / res_m) * res_m / M_PER_MM,

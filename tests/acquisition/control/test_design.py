@@ -34,7 +34,7 @@ from elps.acquisition.control.mpc import (
     kalman_predictor_gain,
 )
 from elps.acquisition.control.offset_free_c import C_SOURCE, format_offset_free_header
-from elps.acquisition.session import acquire
+from elps.acquisition.session import SerialOptions, acquire
 from elps.cli import design_main
 from elps.errors import InputError
 
@@ -184,7 +184,8 @@ def test_loaded_gains_reproduce_the_designed_run_exactly(
     }
     gains = save_gains(loop_design, tmp_path / "gains.json")
     designed = write_protocol(
-        small_protocol(stage, controller={"model": str(reference_model_path())}), "a.yaml"
+        small_protocol(stage, controller={"model": str(reference_model_path()), "kind": "paper"}),
+        "a.yaml",
     )
     loaded = write_protocol(small_protocol(stage, controller={"gains": "gains.json"}), "b.yaml")
     a = elps.open_run(acquire(designed, tmp_path / "a", progress=False).run_dir)
@@ -206,6 +207,40 @@ def test_runs_refuse_gains_for_another_rate_or_horizon(reference, write_protocol
     with pytest.raises(InputError, match="Hp = 4 but the protocol's controller.Hp is 5"):
         acquire(horizon, tmp_path / "h", progress=False)
     assert not (tmp_path / "r").exists() and not (tmp_path / "h").exists()
+
+
+def test_a_gains_files_kind_and_disturbance_model_rule_over_the_protocols(
+    reference, write_protocol, tmp_path
+):
+    """With controller.gains, the run uses the file's kind and disturbance model (kind 'auto'
+    would otherwise be offset_free with an input disturbance); a protocol that asks for another
+    kind or disturbance model explicitly is refused before a run directory exists."""
+    save_gains(design(reference, rate_hz=RATE_HZ), tmp_path / "paper.json")
+    made = design(reference, rate_hz=RATE_HZ, kind="offset_free", disturbance="output")
+    save_gains(made, tmp_path / "of.json")
+    for name, file, kind, disturbance in (
+        ("p", "paper.json", "paper", None),
+        ("o", "of.json", "offset_free", "output"),
+    ):
+        path = write_protocol(small_protocol(controller={"gains": file}), f"{name}.yaml")
+        run = acquire(path, tmp_path / name, progress=False)
+        assert run.outcome.status == "completed"
+        meta = json.loads((tmp_path / name / "metadata.json").read_text())
+        assert meta["controller"]["kind"] == kind
+        assert meta["controller"].get("disturbance") == disturbance
+    refused = {
+        "k": ({"gains": "paper.json", "kind": "offset_free"}, "holds a design of kind 'paper'"),
+        "d": ({"gains": "of.json", "disturbance": "input"}, "designed with disturbance = 'output'"),
+    }
+    for name, (controller, message) in refused.items():
+        path = write_protocol(small_protocol(controller=controller), f"{name}.yaml")
+        with pytest.raises(InputError, match=message):
+            acquire(path, tmp_path / name, progress=False)
+        assert not (tmp_path / name).exists()
+    # the board (uno32, mode c) runs only the paper law: refused before the port is opened
+    board = write_protocol(small_protocol(controller={"gains": "of.json"}), "b.yaml")
+    with pytest.raises(InputError, match="of kind 'offset_free', but the uno32 backend in mode c"):
+        acquire(board, tmp_path / "b", backend="uno32", serial_options=SerialOptions("/dev/none"))
 
 
 @pytest.mark.parametrize(

@@ -7,10 +7,12 @@ import json
 import control
 import numpy as np
 import pytest
+import scipy.linalg
 
 from elps.acquisition.control.model import (
     StateSpaceModel,
     load_model,
+    principal_log,
     reference_model_path,
     save_model,
     zoh,
@@ -60,6 +62,19 @@ def test_resampling_is_exact_zero_order_hold(reference):
     np.testing.assert_allclose(y100, y300[::3], atol=1e-9)
     back = m160.resample(reference.Ts)
     np.testing.assert_allclose(back.G, reference.G, atol=1e-12)
+
+
+def test_principal_log_is_scipys_logm_by_eigendecomposition_or_by_logm_itself(reference):
+    """The fast path (a diagonalisable matrix: the reference model's [[G, H], [0, I]]) gives
+    logm's answer; a defective matrix (a Jordan block) has no eigenvector basis and goes to
+    logm, whose answer is exact there."""
+    n, m = reference.n, reference.m
+    M = np.block([[reference.G, reference.H], [np.zeros((m, n)), np.eye(m)]])
+    np.testing.assert_allclose(principal_log(M), scipy.linalg.logm(M).real, rtol=0, atol=1e-13)
+    jordan = np.array([[2.0, 1.0], [0.0, 2.0]])
+    np.testing.assert_allclose(
+        principal_log(jordan), [[np.log(2.0), 0.5], [0.0, np.log(2.0)]], rtol=1e-12
+    )
 
 
 def test_simulation_matches_python_control(reference):
