@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-import scipy.signal
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -364,6 +363,9 @@ def spectral_bandwidth_hz(
     towards the Nyquist frequency, so smooth noisy recordings before using them as references.
     A constant signal gives 0.
     """
+    # scipy.signal costs ~0.5 s to import: only the protocols with tables need it
+    import scipy.signal
+
     t_s = np.asarray(t_s, dtype=float)
     values = np.asarray(values, dtype=float)
     if np.ptp(values) == 0:

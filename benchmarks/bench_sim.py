@@ -4,8 +4,12 @@ Real-time factor (simulated seconds per wall second) of a full acquisition (rig,
 controller, run-dir writing) without the camera and with the default 640x480 camera, and
 the peak resident memory of a run as long as ``--hour-s`` (default: one simulated hour,
 without camera; the writer streams to disk, so memory does not grow with duration).
+Each case runs in a fresh interpreter (start-up included) ``--repeat`` times; the table
+shows the fastest, by wall time and by the child's CPU time (user + system), which depends
+less on what else loads the machine.
 
-    python benchmarks/bench_sim.py [--camera-s 60] [--hour-s 3600]
+    python benchmarks/bench_sim.py [--camera-s 60] [--hour-s 3600] [--cases plain,hour]
+        [--repeat 3]
 """
 
 from __future__ import annotations
@@ -21,15 +25,18 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import child, protocol_variant  # noqa: E402
 
 
-def run(path: Path) -> tuple[float, float, int]:
-    """Acquire in a child process; returns (wall s, peak RSS MiB, video bytes)."""
+def run(path: Path) -> tuple[float, float, float, int]:
+    """Acquire in a child process; returns (wall s, CPU s, peak RSS MiB, video bytes)."""
     out = Path(tempfile.mkdtemp(prefix="elps-bench-sim-")) / "run"
-    wall, rss, _ = child(
+    wall, rss, cpu = child(
         "from elps.cli import acquire_main\n"
         f"acquire_main([{str(path)!r}, '--out', {str(out)!r}, '--quiet'])\n"
+        "import resource\n"
+        "usage = resource.getrusage(resource.RUSAGE_SELF)\n"
+        "print(usage.ru_utime + usage.ru_stime)\n"
     )
     video = sum(p.stat().st_size for p in (out / "camera").glob("video_*"))
-    return wall, rss, video
+    return wall, float(cpu), rss, video
 
 
 def constant_protocol(duration_s: float, camera: bool, codec: str = "Y800") -> Path:
@@ -45,21 +52,37 @@ def main() -> None:
     parser.add_argument("--plain-s", type=float, default=300.0)
     parser.add_argument("--camera-s", type=float, default=60.0)
     parser.add_argument("--hour-s", type=float, default=3600.0)
+    cases = {
+        "plain": ("no camera", "plain_s", False, "Y800"),
+        "y800": ("camera 640x480 Y800 (default)", "camera_s", True, "Y800"),
+        "hfyu": ("camera 640x480 HFYU", "camera_s", True, "HFYU"),
+        "ffv1": ("camera 640x480 FFV1", "camera_s", True, "FFV1"),
+        "hour": ("no camera, long run", "hour_s", False, "Y800"),
+    }
+    parser.add_argument(
+        "--cases", default=",".join(cases), help=f"comma-separated, of {', '.join(cases)}"
+    )
+    parser.add_argument("--repeat", type=int, default=1, help="runs per case; the best is shown")
     args = parser.parse_args()
-    print("| case | simulated s | wall s | real-time factor | peak RSS MiB | video MB/min |")
-    print("|---|---|---|---|---|---|")
-    cases = [
-        ("no camera", args.plain_s, False, "Y800"),
-        ("camera 640x480 Y800 (default)", args.camera_s, True, "Y800"),
-        ("camera 640x480 HFYU", args.camera_s, True, "HFYU"),
-        ("camera 640x480 FFV1", args.camera_s, True, "FFV1"),
-        ("no camera, long run", args.hour_s, False, "Y800"),
-    ]
-    for label, seconds, camera, codec in cases:
-        wall, rss, video = run(constant_protocol(seconds, camera, codec))
+    chosen = args.cases.split(",")
+    unknown = sorted(set(chosen) - set(cases))
+    if unknown or args.repeat < 1:
+        parser.error(f"--cases: unknown {unknown}" if unknown else "--repeat: expected >= 1")
+    print(
+        "| case | simulated s | wall s | real-time factor | CPU s | CPU real-time factor "
+        "| peak RSS MiB | video MB/min |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for key in chosen:
+        label, seconds_arg, camera, codec = cases[key]
+        seconds = getattr(args, seconds_arg)
+        path = constant_protocol(seconds, camera, codec)
+        runs = [run(path) for _ in range(args.repeat)]
+        wall, cpu = min(r[0] for r in runs), min(r[1] for r in runs)
+        rss, video = max(r[2] for r in runs), runs[0][3]
         print(
-            f"| {label} | {seconds:.0f} | {wall:.1f} | {seconds / wall:.1f}x | {rss:.0f} | "
-            f"{video / 1e6 / seconds * 60:.0f} |",
+            f"| {label} | {seconds:.0f} | {wall:.1f} | {seconds / wall:.1f}x | {cpu:.1f} | "
+            f"{seconds / cpu:.1f}x | {rss:.0f} | {video / 1e6 / seconds * 60:.0f} |",
             flush=True,
         )
 

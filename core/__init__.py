@@ -18,7 +18,18 @@ try:
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0+unknown"
 
-from elps.runs import open_run  # noqa: E402
+if TYPE_CHECKING:
+    from elps.runs import open_run
+
+
+def __getattr__(name: str) -> Any:
+    """``elps.open_run``, imported on first use: ``elps.runs`` needs pandas and xarray
+    (~0.4 s), which an acquisition does not."""
+    if name == "open_run":
+        from elps.runs import open_run
+
+        return open_run
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def process_run(path: str | Path, **options: Any) -> ProcessedRun:
