@@ -8,8 +8,10 @@
    AIC), Re, Wo and the vessel's share of the drop, with the diameter from the video.
 4. Instantaneous flow and peak shear against the truth, for several smoothing spans.
 5. Time to process the fig7 run (640x480 video), tracking and the rest apart.
+6. The cost of the sites along the vessel (``process_run(sites=...)``) on the quickstart
+   run: 0, 3 and 5 sites, interleaved, the median of 3 (``--sites-only``: this alone).
 
-    python benchmarks/bench_processing.py [--run FIG7_RUN_DIR] [--plot fig7.png]
+    python benchmarks/bench_processing.py [--run FIG7_RUN_DIR] [--plot fig7.png] [--sites-only]
 
 Without ``--run`` the fig7 ramp is acquired into a temporary directory first (about a
 minute and 1.8 GB of video, removed afterwards).
@@ -202,14 +204,37 @@ def _plot(r, path: Path) -> None:
     print(f"\nFigure: {path}")
 
 
+def sites_cost(tmp: Path, repeats: int = 3) -> None:
+    """Section 6: process_run on the quickstart run with 0, 3 and 5 sites."""
+    run = acquire("quickstart", tmp / "quickstart", progress=False).run_dir
+    counts = (0, 3, 5)
+    times: dict[int, list[float]] = {n: [] for n in counts}
+    frames = 0
+    for _ in range(repeats):
+        for n in counts:
+            t0 = time.perf_counter()
+            frames = len(process_run(run, sites=n, progress=False, write=False).frames)
+            times[n].append(time.perf_counter() - t0)
+    print(f"\nSites along the vessel: quickstart, {frames} frames, median of {repeats}")
+    print("| sites | process_run (s) | frames/s | extra over none (s) |\n|---|---|---|---|")
+    base = float(np.median(times[0]))
+    for n in counts:
+        median = float(np.median(times[n]))
+        print(f"| {n} | {median:.2f} | {frames / median:.0f} | {median - base:+.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, default=None, help="an existing fig7_ramp run dir")
     parser.add_argument("--plot", type=Path, default=None, help="save the ramp figure here")
+    parser.add_argument("--sites-only", action="store_true", help="section 6 alone")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the runs' notes are expected here
     tmp = Path(tempfile.mkdtemp(prefix="elps-bench-processing-"))
     try:
+        if args.sites_only:
+            sites_cost(tmp)
+            return
         run = args.run
         if run is None:
             t0 = time.perf_counter()
@@ -219,6 +244,7 @@ def main() -> None:
         sync_error(tmp)
         instantaneous(run)
         fig7(run, args.plot)
+        sites_cost(tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_metrics import _wave_frames  # noqa: E402
 
-from elps.metrics.propagation import propagation, site_distance_mm  # noqa: E402
+from elps.metrics.propagation import propagation  # noqa: E402
 from elps.processing.sites import track_sites  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,15 +55,7 @@ def main() -> None:
         arrivals = row[[f"arrival_{j}" for j in range(x.size)]].to_numpy(float)
         ax.plot(arrivals, x, "o", color="white", ms=4, mec="k", mew=0.5,
                 label="arrival at a site (5 sites)" if k == 0 else None)  # fmt: skip
-        t0 = (
-            np.nanmin(arrivals)
-            - site_distance_mm(
-                x[np.nanargmin(arrivals) : np.nanargmin(arrivals) + 1],
-                float(np.median(np.diff(x))),
-                row["pacemaker_mm"],
-            )[0]
-            / row["velocity_mm_s"]
-        )
+        t0 = row["t_pacemaker_s"]  # the fitted wave's time at its source
         ax.plot(t0 + np.abs(xs - row["pacemaker_mm"]) / row["velocity_mm_s"], xs, "w--", lw=1,
                 label="fitted wave" if k == 0 else None)  # fmt: skip
         ax.text(row["t_min"] + 0.2, 0.15,

@@ -13,14 +13,20 @@ from elps.cli.arguments import (
     configure_logging,
     directory_to_write,
     non_empty,
+    non_negative_int,
     positive_float,
 )
 from elps.errors import InputError
 
+SITES_DEFAULT_TEXT = "5"
+"""The default of --sites as its help says it (``elps.processing.pipeline.DEFAULT_SITES``,
+not imported here: ``--help`` stays quick; a test keeps the two equal)."""
+
 
 @command("elps-process")
 def process_main(argv: Sequence[str] | None = None) -> int:
-    """``elps-process RUN_DIR [RUN_DIR ...] [--window-s 5] [--diameter auto]
+    """``elps-process RUN_DIR [RUN_DIR ...] [--window-s 5] [--diameter auto] [--sites 5]
+    [--vessel-length-mm L] [--passive-stage NAME | --passive-diameter-um D]
     [--scheduler ADDRESS] [--cohort-out DIR] [--quiet]``.
 
     Processes the runs (docs/processing.md) and writes each one's report (``report.html``,
@@ -69,6 +75,40 @@ def process_main(argv: Sequence[str] | None = None) -> int:
         "frequency, the vessel's pumping; runs under 100 s have none, and Wo is then empty)",
     )
     parser.add_argument(
+        "--sites",
+        type=non_negative_int,
+        default=None,
+        metavar="N",
+        help="sites along the vessel whose diameters time each contraction's propagation "
+        "(direction, velocity, pacemaker), when the video is tracked; 0: none, else at least "
+        f"3 (default {SITES_DEFAULT_TEXT})",
+    )
+    parser.add_argument(
+        "--vessel-length-mm",
+        type=positive_float("a length in mm"),
+        default=None,
+        metavar="L",
+        help="the segment's length between the pipettes, mm, for stroke volume and the "
+        "vessel's share of the drop (default: vessel.length_mm of the protocol; the report "
+        "says which)",
+    )
+    passive = parser.add_mutually_exclusive_group()
+    passive.add_argument(
+        "--passive-stage",
+        type=non_empty("a stage name"),
+        default=None,
+        metavar="NAME",
+        help="a Ca-free stage whose diameter is the passive one, for the tone (read at each "
+        "stage's Pavg when that stage moved Pavg)",
+    )
+    passive.add_argument(
+        "--passive-diameter-um",
+        type=positive_float("a diameter in µm"),
+        default=None,
+        metavar="D",
+        help="the passive diameter, µm, for the tone at every Pavg",
+    )
+    parser.add_argument(
         "--scheduler",
         type=non_empty("a Dask scheduler address or 'serial'"),
         default=None,
@@ -85,6 +125,8 @@ def process_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.sites in (1, 2):
+        parser.error(f"argument --sites: expected 0 (none) or at least 3, got {args.sites}")
     configure_logging(args.debug)
     from elps.reports.cohort import write_runs_cohort
     from elps.reports.parallel import process_runs
@@ -94,6 +136,10 @@ def process_main(argv: Sequence[str] | None = None) -> int:
         "diameter": args.diameter,
         "compliance_correction": not args.no_compliance_correction,
         "womersley_frequency_hz": args.womersley_hz,
+        **({"sites": args.sites} if args.sites is not None else {}),
+        "vessel_length_mm": args.vessel_length_mm,
+        "passive_stage": args.passive_stage,
+        "passive_diameter_um": args.passive_diameter_um,
     }
     results = process_runs(
         args.run_dirs, scheduler=args.scheduler, progress=not args.quiet, **options

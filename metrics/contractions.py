@@ -698,13 +698,20 @@ def summarize_stages(
     diameter_um, time_s : (N,) the trace, um and s.
     stage_index : (N,) stage of each sample (an index into ``stage_names``).
     stage_names : names of the stages, by index.
-    passive_stage : name of a Ca-free stage whose mean diameter is the passive diameter.
-    passive_diameter_um : the passive diameter, um (instead of ``passive_stage``).
+    passive_stage : name of a Ca-free stage whose diameter is the passive diameter. With
+        ``pavg_cmH2O`` among the ``detection`` keywords and a stage that moved Pavg (its
+        2-98 % range at least 1 cmH2O), the passive diameter of each stage is read off a
+        line D = a + b Pavg fitted to that stage's samples, at the stage's mean Pavg
+        (:func:`passive_at_pressure`): the passive diameter at each transmural pressure;
+        else the stage's mean diameter serves every stage.
+    passive_diameter_um : the passive diameter, um (instead of ``passive_stage``), at every
+        Pavg.
 
     Returns
     -------
     DataFrame indexed by stage name (index name ``stage``), stages in order of appearance;
-    ``.attrs["units"]`` gives the units. The tables of several vessels concatenate
+    ``.attrs["units"]`` gives the units, ``.attrs["passive_source"]`` a sentence saying where
+    the passive diameter came from ("" without one). The tables of several vessels concatenate
     (``pd.concat({vessel: table, ...}, names=["vessel"])``) into a cohort table.
     """
     d, t = _as_trace(diameter_um, time_s)
@@ -723,13 +730,17 @@ def summarize_stages(
         )
     if passive_stage is not None and passive_diameter_um is not None:
         raise InputError("passive_stage, passive_diameter_um: give one of them, not both")
+    pavg = detection.get("pavg_cmH2O")
+    pavg = None if pavg is None else np.asarray(pavg, dtype=float)
+    passive_of: dict[float, float | None] = {s: passive_diameter_um for s in present}
+    source = f"given: {passive_diameter_um:.4g} µm at every Pavg" if passive_diameter_um else ""
     if passive_stage is not None:
         if passive_stage not in names:
             raise InputError(f"passive_stage: {passive_stage!r} is not one of {names}")
         in_passive = stages == names.index(passive_stage)
         if not in_passive.any():
             raise InputError(f"passive_stage: no samples in stage {passive_stage!r}")
-        passive_diameter_um = _diameter_stats(d[in_passive], t[in_passive])[0]
+        passive_of, source = passive_at_pressure(d, t, stages, in_passive, pavg, passive_stage)
     table = find_contractions(d, t, **detection)
     onset = table["t_start"].where(np.isfinite(table["t_start"]), table["t_min"]).to_numpy()
     sample = np.clip(np.searchsorted(t, onset, side="right") - 1, 0, t.size - 1)
@@ -744,9 +755,63 @@ def summarize_stages(
             duration,
             diameter_um=d[mask],
             time_s=t[mask],
-            passive_diameter_um=passive_diameter_um,
+            passive_diameter_um=passive_of.get(s),
         )
     out = pd.DataFrame.from_dict(rows, orient="index")
     out.index.name = "stage"
     out.attrs["units"] = dict(SUMMARY_UNITS)
+    out.attrs["passive_source"] = source
     return out
+
+
+PASSIVE_PRESSURE_RANGE_cmH2O = 1.0
+"""A passive stage whose Pavg spans at least this (2-98 %) gives a passive relation."""
+
+
+def passive_at_pressure(
+    diameter_um: np.ndarray,
+    time_s: np.ndarray,
+    stages: np.ndarray,
+    in_passive: np.ndarray,
+    pavg_cmH2O: np.ndarray | None,
+    passive_stage: str,
+) -> tuple[dict[float, float | None], str]:
+    """The passive diameter of each stage (by stage index) from a passive stage's samples
+    (``in_passive``), and a sentence saying how: a line D = a + b Pavg fitted to them when
+    Pavg moved there by :data:`PASSIVE_PRESSURE_RANGE_cmH2O` or more, read at each stage's
+    time-weighted mean Pavg (stages outside the fitted range are named: extrapolated);
+    else their mean diameter for every stage."""
+    d, t = diameter_um, time_s
+    mean_d = _diameter_stats(d[in_passive], t[in_passive])[0]
+    present = pd.unique(stages[np.isfinite(stages)])
+    if pavg_cmH2O is None:
+        return {s: mean_d for s in present}, (
+            f"the mean diameter of stage {passive_stage!r} ({mean_d:.4g} µm), at every Pavg "
+            "(no pressures)"
+        )
+    p = pavg_cmH2O
+    ok = in_passive & np.isfinite(d) & np.isfinite(p)
+    lo, hi = np.percentile(p[ok], [2, 98]) if ok.sum() >= 3 else (math.nan, math.nan)
+    if not hi - lo >= PASSIVE_PRESSURE_RANGE_cmH2O:
+        level = float(np.nanmedian(p[in_passive])) if np.isfinite(p[in_passive]).any() else 0.0
+        return {s: mean_d for s in present}, (
+            f"the mean diameter of stage {passive_stage!r} ({mean_d:.4g} µm, at Pavg "
+            f"{level:.3g} cmH₂O), at every Pavg: the stage held Pavg, so it gives no passive "
+            "pressure-diameter relation"
+        )
+    slope, intercept = np.polyfit(p[ok], d[ok], 1)
+    out: dict[float, float | None] = {}
+    outside = []
+    for s in present:
+        mask = (stages == s) & np.isfinite(p)
+        level = _diameter_stats(p[mask], t[mask])[0]
+        out[s] = float(intercept + slope * level) if math.isfinite(level) else None
+        if math.isfinite(level) and not lo <= level <= hi:
+            outside.append(f"{level:.3g}")
+    text = (
+        f"stage {passive_stage!r}: D = {intercept:.4g} µm + {slope:.3g} µm/cmH₂O × Pavg, "
+        f"fitted over Pavg {lo:.3g}-{hi:.3g} cmH₂O, at each stage's mean Pavg"
+    )
+    if outside:
+        text += f" (extrapolated at Pavg {', '.join(outside)} cmH₂O)"
+    return out, text

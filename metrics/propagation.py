@@ -19,7 +19,9 @@ it. Per contraction:
    arrived first, which is the pacemaker estimate.
 4. Velocity v with its standard error from the fit's covariance (the slowness 1/v has
    standard error s; v's is v^2 s), direction: "+x" (towards increasing position), "-x", or
-   "both" (from a pacemaker between the sites).
+   "both" (from a pacemaker between the sites); "none" when the slowness is not
+   significantly above 0 (one-sided t test, p >= ``alpha``): the whole tracked region
+   contracted at once, as far as the arrivals resolve (velocity inf).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ COLUMNS: dict[str, str] = {
     "velocity_mm_s": "mm/s",
     "velocity_se_mm_s": "mm/s",
     "pacemaker_mm": "mm",
+    "t_pacemaker_s": "s",
     "n_sites": "1",
     "residual_s": "s",
 }
@@ -118,18 +121,26 @@ def _wave_fit(
     sse, coef, design, xp, direction = best
     slowness = coef[1]
     k_params = 3 if direction == "both" else 2
-    if slowness <= 0:
-        return {"direction": "none", "velocity_mm_s": math.inf, "velocity_se_mm_s": math.nan,
-                "pacemaker_mm": math.nan, "residual_s": math.sqrt(sse / n)}  # fmt: skip
     se = math.nan
-    if n > k_params:
+    resolved = slowness > 0
+    if n > k_params and resolved:
         cov = sse / (n - k_params) * np.linalg.inv(design.T @ design)
-        se = float(math.sqrt(cov[1, 1]) / slowness**2)
+        slowness_se = math.sqrt(cov[1, 1])
+        se = float(slowness_se / slowness**2)
+        # a contraction of the whole vessel at once (no conduction, or faster than the
+        # sites resolve) still fits a small slowness of either sign from the noise: only
+        # one significantly above 0 is a wave
+        resolved = slowness > slowness_se * stats.t.ppf(1 - alpha, n - k_params)
+    if not resolved:
+        return {"direction": "none", "velocity_mm_s": math.inf, "velocity_se_mm_s": math.nan,
+                "pacemaker_mm": math.nan, "t_pacemaker_s": math.nan,
+                "residual_s": math.sqrt(sse / n)}  # fmt: skip
     return {
         "direction": direction,
         "velocity_mm_s": float(1 / slowness),
         "velocity_se_mm_s": se,
         "pacemaker_mm": float(xp),
+        "t_pacemaker_s": float(coef[0]),
         "residual_s": math.sqrt(sse / n),
     }
 
@@ -162,8 +173,9 @@ def propagation(
     its end-systole, ``arrival_<k>`` the half-depth arrival at site k (s; NaN where the site
     did not show it), ``direction`` ("+x", "-x", "both", "none" for a simultaneous
     contraction, "" with fewer than 3 timed sites), ``velocity_mm_s`` and its standard error
-    (NaN with as many parameters as sites), ``pacemaker_mm``, ``n_sites`` timed and the
-    RMS ``residual_s`` of the fit. ``.attrs["position_mm"]`` the sites' positions.
+    (NaN with as many parameters as sites), ``pacemaker_mm``, ``t_pacemaker_s`` (the
+    fitted wave's time at the pacemaker: t0), ``n_sites`` timed and the RMS ``residual_s``
+    of the fit. ``.attrs["position_mm"]`` the sites' positions.
     """
     try:
         d = np.asarray(diameter_um, dtype=float)
@@ -206,7 +218,8 @@ def propagation(
             row |= _wave_fit(x[ok], arrivals[ok], window_mm, alpha)
         else:
             row |= {"direction": "", "velocity_mm_s": math.nan, "velocity_se_mm_s": math.nan,
-                    "pacemaker_mm": math.nan, "residual_s": math.nan}  # fmt: skip
+                    "pacemaker_mm": math.nan, "t_pacemaker_s": math.nan,
+                    "residual_s": math.nan}  # fmt: skip
         rows.append(row)
     columns = ["t_min", *(f"arrival_{k}" for k in range(x.size)), *list(COLUMNS)[1:]]
     out = pd.DataFrame(rows, columns=columns)
@@ -219,14 +232,16 @@ def propagation(
 
 def summarize_propagation(table: pd.DataFrame) -> dict[str, float]:
     """Per-stage figures of :func:`propagation`'s rows for that stage: ``n`` contractions
-    timed, the median velocity (mm/s) and its interquartile range, the share of each
-    direction, and the median pacemaker position (mm)."""
+    timed (a direction found), ``n_simultaneous`` that contracted at once (direction
+    "none"), the median velocity (mm/s) and its interquartile range, the share of each
+    direction among the timed ones, and the median pacemaker position (mm)."""
     timed = table[table["direction"].isin(["+x", "-x", "both"])]
     v = timed["velocity_mm_s"].to_numpy(float)
     n = len(timed)
     q1, median, q3 = np.percentile(v, [25, 50, 75]) if n else (math.nan,) * 3
     return {
         "n": n,
+        "n_simultaneous": int((table["direction"] == "none").sum()),
         "velocity_mm_s": float(median),
         "velocity_iqr_mm_s": float(q3 - q1),
         "share_plus_x": float((timed["direction"] == "+x").mean()) if n else math.nan,

@@ -9,19 +9,22 @@ and compute Eq. 9 flow, Eq. 11 shear stress, Re, Wo and the vessel's share of th
 
     RUN_DIR/processed/
       frames.csv     one row per frame: times, diameters, tracking confidence
+      sites.csv      one row per site and frame: the diameter at N positions along the axis
       windows.csv    one row per window
       fits.csv       one row per fit; fits.json the same with every detail
       sync.json      clock fits, residuals, dropped frames; accuracy against the truth (sim)
       columns.json   name, unit and meaning of every column of every table
-      processed.nc   NetCDF4 with groups frames, ticks, windows, fits
+      processed.nc   NetCDF4 with groups frames, ticks, windows, fits (and sites)
 
 docs/processing.md documents the formats and the methods.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -29,6 +32,7 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 import xarray as xr
+import yaml
 
 from elps.errors import InputError
 from elps.processing import fits as fitting
@@ -43,7 +47,9 @@ from elps.processing.flow import (
     window_peaks,
     window_table,
 )
+from elps.processing.gaps import gap_notes, run_camera_gaps
 from elps.processing.reader import RunData, locate_run, read_run
+from elps.processing.sites import track_video_sites
 from elps.processing.sync import device_clock, fit_frames, to_ticks
 from elps.progress import Steps
 from elps.rundir import write_json_atomic
@@ -56,6 +62,23 @@ OUTPUT_DIR = "processed"
 NETCDF_NAME = "processed.nc"
 NETCDF_ENGINE = "netcdf4"
 """xarray engine of processed.nc (NetCDF4 with groups; the netCDF4 package)."""
+
+
+DEFAULT_SITES = 5
+"""Sites along the vessel tracked when a run has video (``process_run(sites=...)``, 0: none):
+the contractions' propagation (``elps.metrics.propagation``) needs at least 3."""
+SITE_LINES = 8
+"""Scan lines per site (the whole-frame tracker uses 24)."""
+SITE_UNITS = {
+    "site": "1",
+    "frame_index": "1",
+    "t_s": "s",
+    "position_mm": "mm",
+    "inner_diameter": "um",
+    "outer_diameter": "um",
+    "confidence": "1",
+}
+"""Columns of the sites table (one row per site and frame)."""
 
 
 @dataclass(frozen=True)
@@ -153,6 +176,8 @@ DESCRIPTIONS = {
     "Re": "Reynolds number 4 rho |Q| / (pi mu D)",
     "Wo": "Womersley number (D/2) sqrt(2 pi f rho / mu), f in the attributes",
     "vessel_share": "Poiseuille drop across the vessel over the measured dP",
+    "site": "site along the vessel's axis, 0.. in order of position",
+    "position_mm": "site's centre along the axis, from the frame's first column (row)",
 }
 
 
@@ -166,7 +191,9 @@ class ProcessedRun:
     clock with the aligned diameter and the instantaneous flow and shear (:data:`TICK_UNITS`).
     ``windows``: :data:`elps.processing.flow.WINDOW_UNITS` plus ``true_*`` (sim). ``fits``:
     the trend fits. ``sync``: clock fits and alignment accuracy. ``attrs``: settings,
-    sources and notes. ``units``: {table: {column: unit}}.
+    sources and notes (``attrs["sites"]``: how the sites were tracked). ``units``: {table:
+    {column: unit}}. ``sites``: the diameter at several sites along the vessel, one row per
+    site and frame (:data:`SITE_UNITS`; empty without video or with ``sites=0``).
     """
 
     run_dir: Path
@@ -177,6 +204,19 @@ class ProcessedRun:
     sync: dict[str, Any]
     attrs: dict[str, Any]
     units: dict[str, dict[str, str]] = field(default_factory=dict)
+    sites: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(SITE_UNITS)))
+
+    def site_diameters(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(inner diameter (n_sites, n_frames) µm, frame times (n_frames,) s, site positions
+        (n_sites,) mm) from :attr:`sites`, the input of
+        ``elps.metrics.propagation.propagation``; empty arrays without sites."""
+        if self.sites.empty:
+            return np.empty((0, 0)), np.empty(0), np.empty(0)
+        wide = self.sites.pivot(index="site", columns="frame_index", values="inner_diameter")
+        first = self.sites[self.sites["site"] == self.sites["site"].min()]
+        times = first.set_index("frame_index")["t_s"].reindex(wide.columns).to_numpy(float)
+        positions = self.sites.groupby("site")["position_mm"].first().reindex(wide.index)
+        return wide.to_numpy(float), times, positions.to_numpy(float)
 
     @property
     def fits_table(self) -> pd.DataFrame:
@@ -200,6 +240,8 @@ class ProcessedRun:
             "windows": _dataset(self.windows, "window", self.units.get("windows", {})),
             "fits": _dataset(self.fits_table, "fit", {}),
         }
+        if not self.sites.empty:
+            groups["sites"] = _sites_dataset(self.sites, self.units.get("sites", SITE_UNITS))
         root = xr.Dataset(
             attrs={
                 "run_dir": str(self.run_dir),
@@ -215,6 +257,8 @@ class ProcessedRun:
         out = Path(out_dir) if out_dir is not None else self.run_dir / OUTPUT_DIR
         out.mkdir(parents=True, exist_ok=True)
         self.frames.to_csv(out / "frames.csv", index=False)
+        if not self.sites.empty:
+            self.sites.to_csv(out / "sites.csv", index=False)
         self.windows.to_csv(out / "windows.csv", index=False)
         self.fits_table.to_csv(out / "fits.csv", index=False)
         write_json_atomic(out / "fits.json", [f.as_dict() for f in self.fits])
@@ -234,6 +278,7 @@ class ProcessedRun:
                     ("frames", self.frames),
                     ("ticks", self.ticks),
                     ("windows", self.windows),
+                    *((("sites", self.sites),) if not self.sites.empty else ()),
                 )
             },
         )
@@ -270,6 +315,52 @@ def _dataset(table: pd.DataFrame, dim: str, units: dict[str, str]) -> xr.Dataset
             values = values.astype(str)
         data[name] = xr.Variable(dim, values, attrs={"units": units.get(name, "")})
     return xr.Dataset(data)
+
+
+def _sites_dataset(sites: pd.DataFrame, units: dict[str, str]) -> xr.Dataset:
+    """The sites table as 2-D variables (``site``, ``frame``), positions and times as
+    coordinates."""
+    data = {}
+    for name in ("inner_diameter", "outer_diameter", "confidence"):
+        wide = sites.pivot(index="site", columns="frame_index", values=name)
+        data[name] = xr.Variable(
+            ("site", "frame"), wide.to_numpy(float), attrs={"units": units.get(name, "")}
+        )
+    first = sites[sites["site"] == sites["site"].min()].set_index("frame_index")
+    frame_index = np.asarray(wide.columns, dtype=np.int64)
+    coords = {
+        "site": ("site", wide.index.to_numpy(np.int64)),
+        "frame_index": ("frame", frame_index),
+        "t_s": ("frame", first["t_s"].reindex(frame_index).to_numpy(float), {"units": "s"}),
+        "position_mm": (
+            "site",
+            sites.groupby("site")["position_mm"].first().reindex(wide.index).to_numpy(float),
+            {"units": units.get("position_mm", "mm")},
+        ),
+    }
+    return xr.Dataset(data, coords=coords)
+
+
+def add_tables(
+    path: str | Path, tables: dict[str, tuple[pd.DataFrame, str, dict[str, str]]]
+) -> None:
+    """Add ``tables`` ({group: (table, dimension, {column: unit})}) to ``processed.nc`` at
+    ``path`` as groups, replacing groups of the same name: what a later stage (the run
+    report's contractions) keeps beside the processing's tables. The file is rewritten
+    whole and renamed into place, so it is never half written."""
+    target = Path(path)
+    with xr.open_datatree(target, engine=NETCDF_ENGINE) as tree:
+        loaded = tree.load()
+        groups = {node.path: node.to_dataset() for node in loaded.subtree}
+    for name, (table, dim, units) in tables.items():
+        groups[f"/{name}"] = _dataset(table, dim, units)
+    tmp = target.with_name(target.name + ".tmp")
+    try:
+        xr.DataTree.from_dict(groups).to_netcdf(tmp, engine=NETCDF_ENGINE)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(target)
 
 
 def open_processed(path: str | Path) -> xr.DataTree:
@@ -383,6 +474,115 @@ def _frames_table(
     return table, units, source
 
 
+MIN_FRAME_GAP_S = 0.25
+"""Gaps between frames up to this long are always bridged per tick (a few dropped frames
+at 30 fps), s."""
+FRAME_GAP_INTERVALS = 2.5
+"""... and up to this many median frame intervals (a dropped frame and jitter at any rate)."""
+
+
+def frame_gap_limit_s(t_frames_s: np.ndarray) -> float:
+    """Longest gap between frames the per-tick diameter bridges by default, s: the larger of
+    :data:`MIN_FRAME_GAP_S` and :data:`FRAME_GAP_INTERVALS` median intervals between the
+    frames with a time (0.25 s at 30 fps; 1.25 s at 2 fps, where the frames alone are
+    0.5 s apart)."""
+    t = np.asarray(t_frames_s, float)
+    steps = np.diff(t[np.isfinite(t)])
+    steps = steps[steps > 0]
+    if not steps.size:
+        return MIN_FRAME_GAP_S
+    return max(MIN_FRAME_GAP_S, FRAME_GAP_INTERVALS * float(np.median(steps)))
+
+
+def _vessel_length(
+    run: RunData, hydraulics: Hydraulics, given_mm: float | None, notes: list[str]
+) -> tuple[Hydraulics, str]:
+    """The vessel length the windows and stroke volumes use, and where it came from: given
+    to :func:`process_run`, the protocol as written (``vessel.length_mm`` in the run dir's
+    ``protocol.yaml``), or the default (noted: it scales stroke volume and the vessel's
+    share of the drop; the simulator's vessel has it, so a sim run is not noted)."""
+    if given_mm is not None:
+        number = isinstance(given_mm, int | float) and not isinstance(given_mm, bool)
+        if not (number and math.isfinite(given_mm) and given_mm > 0):
+            raise InputError(f"vessel_length_mm: expected a length > 0 (mm), got {given_mm!r}")
+        given = dataclasses.replace(hydraulics, vessel_length_mm=float(given_mm))
+        return given, "the processing's input (elps-process --vessel-length-mm)"
+    written = run.run_dir / "protocol.yaml"
+    try:
+        protocol = yaml.safe_load(written.read_text()) if written.is_file() else None
+    except (OSError, yaml.YAMLError):
+        protocol = None
+    vessel = protocol.get("vessel") if isinstance(protocol, dict) else None
+    if isinstance(vessel, dict) and "length_mm" in vessel:
+        return hydraulics, "the protocol (vessel.length_mm)"
+    if run.metadata.get("backend") == "sim":
+        return hydraulics, "the simulated vessel's (the default)"
+    notes.append(
+        f"vessel length not measured: the default {hydraulics.vessel_length_mm:g} mm "
+        "(stroke volume and the vessel's share of the drop scale with it); give it with "
+        "vessel.length_mm in the protocol or elps-process --vessel-length-mm"
+    )
+    return hydraulics, "the default (not measured)"
+
+
+def _sites_table(
+    run: RunData,
+    frames: pd.DataFrame,
+    n_sites: int,
+    tracker: dict[str, Any],
+    steps: Steps,
+    notes: list[str],
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """The diameter at ``n_sites`` sites along the vessel in every frame of ``frames`` (the
+    video tracked once per site, :func:`elps.processing.sites.track_video_sites`, with the
+    whole-frame tracker's axis, ROI and settings) and how they were tracked."""
+    um_per_px = run.um_per_px
+    if um_per_px is None:
+        notes.append("no sites tracked: without a camera calibration positions have no scale")
+        return pd.DataFrame(columns=list(SITE_UNITS)), {}
+    steps(f"tracking {n_sites} sites along the vessel")
+    tracked = track_video_sites(
+        run.video_source,
+        n_sites,
+        um_per_px=um_per_px,
+        axis=tracker.get("axis", "auto"),
+        roi=tracker.get("roi"),
+        n_lines=SITE_LINES,
+        settings=tracker.get("settings"),
+        progress=steps.enabled,
+        desc=steps.label("tracking sites"),
+    )
+    positions_mm = np.asarray(tracked.attrs["position_px"]) * um_per_px * 1e-3
+    video_index = frames["video_index"].to_numpy()
+    parts = []
+    for k, position in enumerate(positions_mm):
+        rows = tracked.xs(k, level="site").reindex(video_index)
+        part = pd.DataFrame(
+            {
+                "site": np.full(len(frames), k, dtype=np.int64),
+                "frame_index": frames["frame_index"].to_numpy(),
+                "t_s": frames["t_s"].to_numpy(),
+                "position_mm": np.full(len(frames), position),
+            }
+        )
+        for name in ("inner_diameter", "outer_diameter", "confidence"):
+            part[name] = rows[name].to_numpy(float)
+        parts.append(part)
+    windows = tracked.attrs["windows"]
+    along = 0 if tracked.attrs["axis"] == "horizontal" else 1
+    info = {
+        "n_sites": n_sites,
+        "n_lines": SITE_LINES,
+        "axis": tracked.attrs["axis"],
+        "position_mm": positions_mm.tolist(),
+        "window_mm": float(np.median([w[along + 2] - w[along] for w in windows]))
+        * um_per_px
+        * 1e-3,
+        "windows_px": [list(w) for w in windows],
+    }
+    return pd.concat(parts, ignore_index=True), info
+
+
 def process_run(
     path: str | Path,
     *,
@@ -395,8 +595,10 @@ def process_run(
     womersley_frequency_hz: float | None = None,
     device_latency_s: float | None = None,
     camera_latency_s: float | None = None,
-    max_frame_gap_s: float = 0.25,
+    max_frame_gap_s: float | None = None,
     tracker: dict[str, Any] | None = None,
+    sites: int = DEFAULT_SITES,
+    vessel_length_mm: float | None = None,
     progress: bool = True,
     write: bool = True,
     out_dir: str | Path | None = None,
@@ -415,9 +617,15 @@ def process_run(
     fixed delays of the device link (default: the configured ``rig.transport_latency_s``)
     and of the camera (default: ``camera.readout_latency_s`` of the metadata; the
     simulator's readout for sim runs). ``max_frame_gap_s``: longest gap between frames
-    bridged when aligning the diameter with the ticks. ``tracker``: keyword arguments of
-    :func:`elps.processing.diameter.track_video` (``axis``, ``roi``, ``n_lines``,
-    ``settings``). ``progress``: say each step on stderr, with a bar for the tracking.
+    bridged when aligning the diameter with the ticks (default :func:`frame_gap_limit_s`:
+    a few frame intervals, so that a 2-fps recording is bridged too). ``tracker``: keyword
+    arguments of :func:`elps.processing.diameter.track_video` (``axis``, ``roi``,
+    ``n_lines``, ``settings``). ``sites``: when the video is tracked, also the diameter at this many
+    sites along the vessel (:data:`DEFAULT_SITES`; 0: none; else at least 3, what the
+    propagation of contractions needs), :attr:`ProcessedRun.sites`. ``vessel_length_mm``:
+    the segment's length (default: the protocol's ``vessel.length_mm``); where it came from
+    is in ``attrs["vessel_length_source"]``. ``progress``: say each step on stderr, with a
+    bar for the tracking.
     """
     if diameter not in ("auto", "video", "truth", "none"):
         raise InputError(f"diameter: expected 'auto', 'video', 'truth' or 'none', got {diameter!r}")
@@ -428,11 +636,19 @@ def process_run(
             "womersley_frequency_hz: expected a finite frequency > 0 Hz (or None: the "
             f"diameter's dominant frequency), got {womersley_frequency_hz!r}"
         )
+    if (
+        isinstance(sites, bool)
+        or not isinstance(sites, int | np.integer)
+        or not (sites == 0 or sites >= 3)
+    ):
+        raise InputError(f"sites: expected 0 (none) or a whole number >= 3, got {sites!r}")
     locate_run(path)  # a path that holds no run is refused in one line, before any step
     steps = Steps(Path(path).resolve().name or str(path), progress)
     steps("reading run")
     run = read_run(path)
     notes = list(run.notes)
+    camera_gaps = run_camera_gaps(run)  # a stalled or lost camera
+    notes.extend(gap_notes(camera_gaps))
     device_latency_s, camera_latency_s = _latencies(run, device_latency_s, camera_latency_s, notes)
     control = run.control
     steps("synchronising clocks")
@@ -450,8 +666,13 @@ def process_run(
     frames, frame_units, source = _frames_table(
         run, diameter, camera_latency_s, tracker or {}, steps, sync_report, notes
     )
+    site_table, site_info = pd.DataFrame(columns=list(SITE_UNITS)), {}
+    if source == "video" and sites:
+        site_table, site_info = _sites_table(run, frames, int(sites), tracker or {}, steps, notes)
     steps("flow and shear")
-    hydraulics = Hydraulics.from_protocol(run.protocol)
+    hydraulics, length_source = _vessel_length(
+        run, Hydraulics.from_protocol(run.protocol), vessel_length_mm, notes
+    )
     valve_delay = int(run.metadata.get("command_delay_ticks") or 0)
     ticks = pd.DataFrame(
         {
@@ -465,6 +686,8 @@ def process_run(
     diam, source = _diameters(run, frames, source, diameter, notes)
     ticks["inner_diameter"] = ticks["outer_diameter"] = np.nan
     if diam is not None:
+        if max_frame_gap_s is None:
+            max_frame_gap_s = frame_gap_limit_s(diam["t_s"].to_numpy(float))
         aligned = to_ticks(
             diam["t_s"].to_numpy(),
             diam[["inner_diameter", "outer_diameter"]].to_numpy(float),
@@ -543,9 +766,13 @@ def process_run(
         "device_latency_s": device_latency_s,
         "camera_latency_s": camera_latency_s,
         "hydraulics": hydraulics.__dict__,
+        "vessel_length_source": length_source,
         "accuracy": accuracy,
         "dropped_s": run.dropped_s,
+        "max_frame_gap_s": max_frame_gap_s,
+        "sites": site_info,
         "notes": notes,
+        "camera_gaps": [gap.as_dict() for gap in camera_gaps],
     }
     for note in notes[len(run.notes) :]:
         log.warning("%s: %s", run.run_dir, note)
@@ -557,7 +784,13 @@ def process_run(
         fits=results,
         sync=sync_report,
         attrs=attrs,
-        units={"frames": frame_units, "ticks": tick_units, "windows": window_units},
+        units={
+            "frames": frame_units,
+            "ticks": tick_units,
+            "windows": window_units,
+            "sites": dict(SITE_UNITS),
+        },
+        sites=site_table,
     )
     if write:
         steps(f"writing {OUTPUT_DIR}/")

@@ -10,13 +10,21 @@ speed and origin.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import pandas as pd
 
 from elps.errors import InputError
-from elps.processing.diameter import Axis, TrackerSettings, detect_axis, track_frames
+from elps.frames import read_chunks
+from elps.processing.diameter import (
+    Axis,
+    TrackerSettings,
+    detect_axis,
+    track_frames,
+    track_video,
+)
 
 SITE_COLUMNS = ("site", "frame")
 """Index levels of :func:`track_sites`'s table."""
@@ -43,6 +51,38 @@ def site_windows(
     return [(x0, int(a), x1, int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
+def _check_sites(n_sites: object) -> int:
+    if isinstance(n_sites, bool) or not isinstance(n_sites, int | np.integer) or n_sites < 1:
+        raise InputError(f"n_sites: expected a whole number of sites >= 1, got {n_sites!r}")
+    return int(n_sites)
+
+
+def _axis(first_frame: np.ndarray, axis: Axis | Literal["auto"]) -> Axis:
+    if axis == "auto":
+        return detect_axis(first_frame)
+    if axis not in ("horizontal", "vertical"):
+        raise InputError(f"axis: expected 'horizontal', 'vertical' or 'auto', got {axis!r}")
+    return axis
+
+
+def _stacked(
+    tables: dict[int, pd.DataFrame],
+    axis: Axis,
+    windows: list[tuple[int, int, int, int]],
+    um_per_px: float,
+) -> pd.DataFrame:
+    out = pd.concat(tables, names=list(SITE_COLUMNS))
+    along = 0 if axis == "horizontal" else 1
+    out.attrs.update(
+        axis=axis,
+        windows=windows,
+        position_px=[(w[along] + w[along + 2]) / 2 for w in windows],
+        um_per_px=float(um_per_px),
+        units=dict(tables[0].attrs.get("units", {})),
+    )
+    return out
+
+
 def track_sites(
     frames: np.ndarray,
     n_sites: int,
@@ -62,28 +102,52 @@ def track_sites(
     pixels from the frame's edge; times ``um_per_px`` for µm), ``um_per_px``, and ``units``
     (the tracker's).
     """
-    if isinstance(n_sites, bool) or not isinstance(n_sites, int | np.integer) or n_sites < 1:
-        raise InputError(f"n_sites: expected a whole number of sites >= 1, got {n_sites!r}")
+    n_sites = _check_sites(n_sites)
     stack = np.asarray(frames)
     if stack.ndim != 3 or stack.shape[0] == 0:
         raise InputError(f"frames: expected a (n, h, w) stack of frames, got shape {stack.shape}")
-    if axis == "auto":
-        axis = detect_axis(stack[0])
-    elif axis not in ("horizontal", "vertical"):
-        raise InputError(f"axis: expected 'horizontal', 'vertical' or 'auto', got {axis!r}")
-    windows = site_windows(stack.shape[1:], axis, int(n_sites), roi)
+    axis = _axis(stack[0], axis)
+    windows = site_windows(stack.shape[1:], axis, n_sites, roi)
     extra = {"settings": settings} if settings is not None else {}
     tables = {
         k: track_frames(stack, um_per_px, axis, window, n_lines, **extra)
         for k, window in enumerate(windows)
     }
-    out = pd.concat(tables, names=list(SITE_COLUMNS))
-    along = 0 if axis == "horizontal" else 1
-    out.attrs.update(
-        axis=axis,
-        windows=windows,
-        position_px=[(w[along] + w[along + 2]) / 2 for w in windows],
-        um_per_px=float(um_per_px),
-        units=dict(tables[0].attrs.get("units", {})),
-    )
-    return out
+    return _stacked(tables, axis, windows, um_per_px)
+
+
+def track_video_sites(
+    source: str | Path,
+    n_sites: int,
+    um_per_px: float = 1.0,
+    axis: Axis | Literal["auto"] = "auto",
+    roi: tuple[int, int, int, int] | None = None,
+    n_lines: int = 8,
+    settings: TrackerSettings | None = None,
+    *,
+    progress: bool | None = None,
+    desc: str = "tracking sites",
+) -> pd.DataFrame:
+    """:func:`track_sites` on a video file, a TIFF stack or a run's camera folder, streamed:
+    :func:`~elps.processing.diameter.track_video` once per site (each pass decodes the
+    video again, so memory stays bounded however long the run). Same table; frames numbered
+    from 0 in video order. ``progress`` and ``desc``: the tracker's bar, one per site."""
+    n_sites = _check_sites(n_sites)
+    first = next(read_chunks(source, 1))[0]
+    axis = _axis(first, axis)
+    windows = site_windows(first.shape, axis, n_sites, roi)
+    extra = {"settings": settings} if settings is not None else {}
+    tables = {
+        k: track_video(
+            source,
+            um_per_px,
+            axis,
+            window,
+            n_lines,
+            progress=progress,
+            desc=f"{desc} {k + 1}/{n_sites}",
+            **extra,
+        )
+        for k, window in enumerate(windows)
+    }
+    return _stacked(tables, axis, windows, um_per_px)

@@ -27,10 +27,9 @@ from pathlib import Path
 import pandas as pd
 
 from elps.errors import InputError
-from elps.metrics.contractions import SUMMARY_UNITS
 from elps.metrics.statistics import compare_stages
 from elps.reports import figures, tables
-from elps.reports.content import RunOutcome
+from elps.reports.content import METRICS_UNITS, RunOutcome
 from elps.reports.html import cohort_html
 from elps.reports.pdf import Document, write_pages
 from elps.reports.style import laid_out
@@ -38,8 +37,10 @@ from elps.reports.style import laid_out
 COHORT_DIR = "cohort"
 DEFAULT_STAGES = ("no_flow", "flow")
 """The validation protocol's stages (paper section 2.1)."""
-TESTED_VALUES = ("frequency", "EF", "FPF", "amplitude", "D_mean")
-"""Per-stage metrics compared between the two stages; ``frequency`` is the Fig. 6b one."""
+TESTED_VALUES = ("frequency", "EF", "FPF", "amplitude", "D_mean", "velocity_mm_s")
+"""Per-stage metrics compared between the two stages; ``frequency`` is the Fig. 6b one;
+``velocity_mm_s`` the contractions' median propagation velocity (runs with sites; left out
+with fewer than two vessels timed in both stages)."""
 
 
 @dataclass(frozen=True)
@@ -81,10 +82,10 @@ def cohort_table(metrics: Mapping[str, pd.DataFrame]) -> pd.DataFrame:
     if not present:
         return pd.DataFrame(
             index=pd.MultiIndex.from_tuples([], names=["vessel", "stage"]),
-            columns=list(SUMMARY_UNITS),
+            columns=list(METRICS_UNITS),
         )
     table = pd.concat(present, names=["vessel"])
-    table.attrs["units"] = dict(SUMMARY_UNITS)
+    table.attrs["units"] = dict(METRICS_UNITS)
     return table
 
 
@@ -120,7 +121,7 @@ def cohort_tests(
         rows[value] = {
             "stage_a": stage_a,
             "stage_b": stage_b,
-            "unit": SUMMARY_UNITS.get(value, ""),
+            "unit": METRICS_UNITS.get(value, ""),
             **dataclasses.asdict(result),
         }
     out = pd.DataFrame.from_dict(rows, orient="index")

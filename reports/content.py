@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +25,18 @@ import yaml
 from matplotlib.figure import Figure, FigureBase
 
 import elps
-from elps.metrics.contractions import find_contractions, summarize_stages
-from elps.processing.pipeline import OUTPUT_DIR, ProcessedRun, process_run
+from elps.errors import InputError
+from elps.metrics.contractions import COLUMNS as CONTRACTION_COLUMN_UNITS
+from elps.metrics.contractions import SUMMARY_UNITS, find_contractions, summarize_stages
+from elps.metrics.propagation import propagation, summarize_propagation
+from elps.processing.gaps import CameraGap, gap_warning
+from elps.processing.pipeline import (
+    NETCDF_NAME,
+    OUTPUT_DIR,
+    ProcessedRun,
+    add_tables,
+    process_run,
+)
 from elps.processing.reader import IMPORT_BACKEND
 from elps.progress import Steps
 from elps.reports import figures, tables
@@ -39,6 +49,27 @@ log = logging.getLogger(__name__)
 
 HTML_NAME = "report.html"
 PDF_NAME = "report.pdf"
+CONTRACTIONS_NAME = "contractions.csv"
+"""One row per contraction (``find_contractions`` with the stage of its onset and, with
+sites, its propagation), written beside the report."""
+PROPAGATION_NAME = "propagation.csv"
+"""One row per contraction of the sites' mean trace (``stage_propagation``), with sites."""
+PROPAGATION_STAGES_NAME = "propagation_stages.csv"
+"""The propagation per stage (``summarize_propagation``), with sites."""
+CONTRACTION_UNITS = {
+    **CONTRACTION_COLUMN_UNITS,
+    "stage": "",
+    "direction": "",
+    "velocity_mm_s": "mm/s",
+    "velocity_se_mm_s": "mm/s",
+    "pacemaker_mm": "mm",
+    "n_sites": "1",
+}
+"""Units of the columns of ``contractions.csv`` (and the ``contractions`` group of
+processed.nc)."""
+MATCH_S = 0.5
+"""Largest distance between a contraction's end-systole in the whole-frame trace and in the
+sites' mean trace for the propagation to join it in contractions.csv, s."""
 
 TRACE_RATE_HZ = 30.0
 """Without video frames the diameter trace for contraction detection is the tick-aligned
@@ -76,6 +107,10 @@ class ReportFigure:
     draw: Callable[..., FigureBase]
 
 
+MARK_COLUMNS = ("t_s", "stage", "note", "client")
+"""Columns of :func:`operator_marks`."""
+
+
 @dataclass(frozen=True)
 class RunReport:
     """The content of one run's report.
@@ -88,7 +123,10 @@ class RunReport:
     in ``.attrs["units"]``); ``contractions``: one row per contraction; ``fits``: the fits
     made (:data:`FITS_COLUMNS`); ``fits_not_made``: how many the processing could not make
     (too few windows; ``fits.csv`` says why). ``figures``: in display order. ``tables``: the
-    numbered tables as both formats show them (metrics, tracking errors, fits).
+    numbered tables as both formats show them (metrics, propagation, tracking errors, fits).
+    ``propagation``, ``propagation_stages``: :func:`stage_propagation` (empty without sites).
+    ``marks``: the operator's marks (:func:`operator_marks`), drawn on the time-series
+    figures and listed in the last table.
     """
 
     run_dir: Path
@@ -106,6 +144,9 @@ class RunReport:
     tables: tuple[tables.Table, ...]
     settings: tables.Table
     fits_not_made: int = 0
+    propagation: pd.DataFrame = field(default_factory=pd.DataFrame)
+    propagation_stages: pd.DataFrame = field(default_factory=pd.DataFrame)
+    marks: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(MARK_COLUMNS)))
 
     @property
     def summary_table(self) -> tables.Table:
@@ -136,9 +177,7 @@ def diameter_trace(processed: ProcessedRun) -> tuple[np.ndarray, np.ndarray, np.
     ticks, frames = processed.ticks, processed.frames
     if "inner_diameter" in frames and frames["inner_diameter"].notna().any():
         t = frames["t_s"].to_numpy(float)
-        d = frames["inner_diameter"].to_numpy(float)
-        k = np.clip(np.searchsorted(ticks["t_s"].to_numpy(), t, side="right") - 1, 0, None)
-        return t, d, ticks["stage"].to_numpy()[k]
+        return t, frames["inner_diameter"].to_numpy(float), _stage_at(processed, t)
     if not ticks["inner_diameter"].notna().any():
         return np.array([]), np.array([]), np.array([], dtype=int)
     dt = float(np.median(np.diff(ticks["t_s"].to_numpy())))
@@ -151,24 +190,125 @@ def diameter_trace(processed: ProcessedRun) -> tuple[np.ndarray, np.ndarray, np.
     )
 
 
-def stage_metrics(processed: ProcessedRun, names: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+def stage_metrics(
+    processed: ProcessedRun,
+    names: list[str],
+    passive_stage: str | None = None,
+    passive_diameter_um: float | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(Table 2-style metrics per stage, contractions) of the run's diameter trace (empty
-    tables without a diameter); stroke volume with the configured vessel length."""
+    tables without a diameter); stroke volume with the processing's vessel length; the
+    passive diameter (for the tone) from ``passive_stage`` at each stage's Pavg, or
+    ``passive_diameter_um`` (``summarize_stages``; its source in
+    ``.attrs["passive_source"]``)."""
     t, d, stage = diameter_trace(processed)
     if t.size < 2 or np.isfinite(d).sum() < 2:
         return pd.DataFrame(), pd.DataFrame(columns=["t_start", "t_min", "t_end", "complete"])
     length_mm = (processed.attrs.get("hydraulics") or {}).get("vessel_length_mm")
-    ticks = processed.ticks
     # with Pavg, diameter changes the run's passive pressure-diameter relation explains are
     # not contractions (elps.metrics.passive); the contractions' note says which applied
-    pavg = (
-        np.interp(t, ticks["t_s"].to_numpy(float), ticks["Pavg"].to_numpy(float))
-        if "Pavg" in ticks and ticks["Pavg"].notna().all()
-        else None
+    pavg = _frame_pavg(processed, t)
+    metrics = summarize_stages(
+        d,
+        t,
+        stage,
+        names,
+        passive_stage=passive_stage,
+        passive_diameter_um=passive_diameter_um,
+        length_mm=length_mm,
+        pavg_cmH2O=pavg,
     )
-    metrics = summarize_stages(d, t, stage, names, length_mm=length_mm, pavg_cmH2O=pavg)
     contractions = find_contractions(d, t, length_mm=length_mm, pavg_cmH2O=pavg)
     return metrics, contractions
+
+
+def _frame_pavg(processed: ProcessedRun, t: np.ndarray) -> np.ndarray | None:
+    """Pavg at times ``t`` (s), interpolated from the ticks; None when the run lacks it."""
+    ticks = processed.ticks
+    if "Pavg" in ticks and len(ticks) and ticks["Pavg"].notna().all():
+        return np.interp(t, ticks["t_s"].to_numpy(float), ticks["Pavg"].to_numpy(float))
+    return None
+
+
+def _stage_at(processed: ProcessedRun, t: np.ndarray) -> np.ndarray:
+    """Stage index at times ``t``: that of the last tick at or before each."""
+    ticks = processed.ticks
+    k = np.clip(np.searchsorted(ticks["t_s"].to_numpy(), t, side="right") - 1, 0, None)
+    return ticks["stage"].to_numpy()[k]
+
+
+PROPAGATION_STAGE_UNITS = {
+    "n": "1",
+    "n_simultaneous": "1",
+    "velocity_mm_s": "mm/s",
+    "velocity_iqr_mm_s": "mm/s",
+    "share_plus_x": "1",
+    "share_minus_x": "1",
+    "share_both": "1",
+    "pacemaker_mm": "mm",
+}
+"""Units of :func:`stage_propagation`'s per-stage table."""
+
+
+def stage_propagation(
+    processed: ProcessedRun, names: list[str]
+) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+    """(one row per contraction: :func:`elps.metrics.propagation.propagation` of the sites'
+    diameters with the stage of its end-systole; one row per stage:
+    :func:`~elps.metrics.propagation.summarize_propagation`; notes). Empty tables without
+    sites (no video, ``sites=0``). With Pavg, passive distension is removed at every site
+    as for the contractions."""
+    d, t, x = processed.site_diameters()
+    if not d.size:
+        return pd.DataFrame(), pd.DataFrame(), []
+    info = processed.attrs.get("sites") or {}
+    try:
+        waves = propagation(
+            d, t, x, window_mm=info.get("window_mm"), pavg_cmH2O=_frame_pavg(processed, t)
+        )
+    except InputError as error:
+        return pd.DataFrame(), pd.DataFrame(), [f"Propagation not computed: {error}."]
+    waves.insert(
+        0,
+        "stage",
+        [names[int(k)] for k in _stage_at(processed, waves["t_min"].to_numpy(float))],
+    )
+    order = [n for n in names if n in set(waves["stage"])]
+    per_stage = pd.DataFrame(
+        [summarize_propagation(waves[waves["stage"] == n]) for n in order],
+        index=pd.Index(order, name="stage"),
+    )
+    per_stage.attrs["units"] = PROPAGATION_STAGE_UNITS
+    return waves, per_stage, []
+
+
+def operator_marks(events: list[dict[str, Any]], processed: ProcessedRun) -> pd.DataFrame:
+    """The operator's marks of the run (``events.jsonl`` lines of kind "mark": a live
+    console's, with ``note`` and ``client``, or an imported recording's, whose text is the
+    ``message``), in time order: host time ``t_s`` (s), the ``stage`` then running, the
+    ``note`` and who made it (``client``; "" when the event does not say)."""
+    rows = [
+        (
+            float(e["t_host_s"]),
+            str(e.get("note", e.get("message", ""))),
+            str(e.get("client", "")),
+        )
+        for e in events
+        if e.get("kind") == "mark" and isinstance(e.get("t_host_s"), int | float)
+    ]
+    if not rows or processed.ticks.empty:
+        return pd.DataFrame(columns=list(MARK_COLUMNS))
+    rows.sort(key=lambda r: r[0])
+    t = np.array([r[0] for r in rows])
+    names = stage_names(read_metadata(processed.run_dir), processed.ticks)
+    return pd.DataFrame(
+        {
+            "t_s": t,
+            "stage": [names[int(k)] for k in _stage_at(processed, t)],
+            "note": [r[1] for r in rows],
+            "client": [r[2] for r in rows],
+        }
+    )
 
 
 def _note(contractions: pd.DataFrame) -> list[str]:
@@ -302,6 +442,26 @@ def run_summary(
     }
 
 
+def measured_inputs(processed: ProcessedRun, metrics: pd.DataFrame) -> dict[str, str]:
+    """Where the inputs that change published numbers came from (issue 13): the vessel
+    length (stroke volume, the vessel's share of the drop) and the passive diameter (the
+    tone), as label -> text for the run summary."""
+    attrs = processed.attrs
+    length = (attrs.get("hydraulics") or {}).get("vessel_length_mm")
+    out = {
+        "vessel length": f"{_fmt(float(length))} mm, from "
+        f"{attrs.get('vessel_length_source') or 'the protocol'}"
+        if length is not None
+        else "unknown"
+    }
+    if len(metrics):
+        out["passive diameter"] = metrics.attrs.get("passive_source") or (
+            "none, so no tone: give elps-process --passive-stage NAME (a Ca²⁺-free stage) "
+            "or --passive-diameter-um D"
+        )
+    return out
+
+
 def quality_warnings(
     processed: ProcessedRun,
     metadata: dict[str, Any],
@@ -334,6 +494,8 @@ def quality_warnings(
                 f"{name} clock fit: 99th percentile residual {p99 * 1e3:.2f} ms "
                 f"(> {SYNC_P99_LIMIT_S * 1e3:.0f} ms)"
             )
+    gaps = [CameraGap(**g) for g in processed.attrs.get("camera_gaps") or ()]
+    out.extend(filter(None, [gap_warning(gaps)]))  # a stalled or lost camera
     dropped = int(processed.sync.get("dropped_frames") or 0)
     if dropped:
         total = dropped + len(processed.frames)
@@ -450,8 +612,16 @@ def _figures(
     tracking: pd.DataFrame,
     metrics: pd.DataFrame,
     contractions: pd.DataFrame,
+    waves: pd.DataFrame,
+    marks: pd.DataFrame,
 ) -> list[ReportFigure]:
     unit = _diameter_unit(processed)
+    marked = (
+        f" Vertical lines: the operator's marks, numbered as in the marks table "
+        f"(Table {_marks_table_number(processed, metrics, waves)})."
+        if len(marks)
+        else ""
+    )
     cm = unit_symbol("cmH2O")
     rms = tracking.loc["all"]
     drawings: list[tuple[str, Callable[..., FigureBase | None]]] = []
@@ -462,22 +632,27 @@ def _figures(
                 "(dashed) and measured pressure difference ΔP = P1 − P2 and mean pressure "
                 "P_{avg} = (P1 + P2)/2, the vessel's diameter and the valve state; protocol "
                 f"stages shaded. RMS tracking error over the run: ΔP {rms['dP_rms_error']:.3f} "
-                f"{cm}, P_{{avg}} {rms['Pavg_rms_error']:.3f} {cm}.",
+                f"{cm}, P_{{avg}} {rms['Pavg_rms_error']:.3f} {cm}." + marked,
                 functools.partial(
-                    figures.tracking_figure, processed.ticks, names, diameter_unit=unit
+                    figures.tracking_figure,
+                    processed.ticks,
+                    names,
+                    diameter_unit=unit,
+                    marks=marks,
                 ),
             )
         )
     else:
         drawings.append(
             (
-                _recording_caption(processed, metadata),
+                _recording_caption(processed, metadata) + marked,
                 functools.partial(
                     figures.recording_figure,
                     _diameters(processed),
                     processed.ticks,
                     names,
                     diameter_unit=unit,
+                    marks=marks,
                 ),
             )
         )
@@ -490,7 +665,7 @@ def _figures(
                 f"{_count(len(contractions), 'contraction')}, {complete} complete (relaxed "
                 "before the next one). Onset and end-diastolic diameter EDD, end-systole and "
                 "end-systolic diameter ESD, end of relaxation; hollow markers: incomplete "
-                "contractions.",
+                "contractions." + marked,
                 functools.partial(
                     figures.contractions_figure,
                     t,
@@ -499,12 +674,16 @@ def _figures(
                     processed.ticks,
                     names,
                     diameter_unit=unit,
+                    marks=marks,
                 ),
             )
         )
+    if len(waves):
+        caption, draw = _kymograph(processed, names, waves, unit, marks)
+        drawings.append((caption + marked, draw))
     drawings.append(
         (
-            _windows_caption(processed, bool(len(metrics))),
+            _windows_caption(processed, bool(len(metrics))) + marked,
             functools.partial(
                 figures.windows_figure,
                 processed.windows,
@@ -512,11 +691,12 @@ def _figures(
                 names,
                 contractions if len(metrics) else None,
                 diameter_unit=unit,
+                marks=marks,
             ),
         )
     )
     if any(f.success and f.used for f in processed.fits):
-        fits_table = 1 + bool(len(metrics)) + has_references(processed)
+        fits_table = _fits_table_number(processed, metrics, waves)
         drawings.append(
             (
                 f"Trend fits of the window means (cf. Fig. 8 of {PAPER}): one panel per "
@@ -533,18 +713,76 @@ def _figures(
     return out
 
 
+def _fits_table_number(processed: ProcessedRun, metrics: pd.DataFrame, waves: pd.DataFrame) -> int:
+    """The number of the fits table: after the metrics, propagation and tracking tables
+    (:func:`_tables`' order), those the run has."""
+    return 1 + bool(len(metrics)) + bool(len(waves)) + has_references(processed)
+
+
+def _marks_table_number(processed: ProcessedRun, metrics: pd.DataFrame, waves: pd.DataFrame) -> int:
+    """The number of the marks table, the last: after the fits table when there is one."""
+    made = any(f.success for f in processed.fits)
+    return _fits_table_number(processed, metrics, waves) + made
+
+
+def _kymograph(
+    processed: ProcessedRun,
+    names: list[str],
+    waves: pd.DataFrame,
+    unit: str,
+    marks: pd.DataFrame,
+) -> tuple[str, Callable[..., FigureBase | None]]:
+    d, t, x = processed.site_diameters()
+    timed = int(waves["direction"].isin(["+x", "-x", "both"]).sum())
+    at_once = int((waves["direction"] == "none").sum())
+    caption = (
+        f"Space-time map (kymograph) of the inner diameter at {_count(x.size, 'site')} along "
+        f"the vessel (centres {number(x[0], 3)}–{number(x[-1], 3)} mm from the frame's edge); "
+        "dots: each contraction's arrival at a site (its falling flank at half depth)"
+        + ("; crosses: the fitted pacemaker" if timed else "")
+        + f". {_count(len(waves), 'contraction')}: {timed} timed as a travelling wave"
+        + (" (below, the first close up, dashed: the fitted wave)" if timed else "")
+        + (
+            f", {at_once} at once along the tracked length (no delay the arrivals resolve)"
+            if at_once
+            else ""
+        )
+        + "."
+    )
+    return caption, functools.partial(
+        figures.kymograph_figure,
+        t,
+        x,
+        d,
+        waves,
+        processed.ticks,
+        names,
+        diameter_unit=unit,
+        marks=marks,
+    )
+
+
 def _tables(
     processed: ProcessedRun,
     tracking: pd.DataFrame,
     metrics: pd.DataFrame,
     fits: pd.DataFrame,
     not_made: int,
+    propagation_stages: pd.DataFrame,
+    marks: pd.DataFrame,
 ) -> list[tables.Table]:
     out = []
     if len(metrics):
         out.append(
             tables.metrics_table(
                 metrics, f"Contraction metrics per stage (cf. Table 2 of {PAPER})."
+            )
+        )
+    if len(propagation_stages):
+        out.append(
+            tables.propagation_table(
+                propagation_stages,
+                "Propagation of the contractions along the vessel per stage.",
             )
         )
     if has_references(processed):
@@ -562,20 +800,33 @@ def _tables(
                 not_made,
             )
         )
+    if len(marks):
+        out.append(tables.marks_table(marks, "The operator's marks."))
     return out
 
 
-def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunReport:
+def build_run_report(
+    processed: ProcessedRun,
+    *,
+    progress: bool = False,
+    passive_stage: str | None = None,
+    passive_diameter_um: float | None = None,
+) -> RunReport:
     """Assemble the report of a processed run (its run directory's ``metadata.json`` and
     ``events.jsonl`` supply the summary, configuration and events). ``progress``: say the
-    steps on stderr."""
+    steps on stderr. ``passive_stage``, ``passive_diameter_um``: where the tone's passive
+    diameter comes from (:func:`stage_metrics`; neither: no tone, as the table says)."""
     steps = Steps(processed.run_dir.name, progress)
     metadata = read_metadata(processed.run_dir)
     events = read_events(processed.run_dir / "events.jsonl")
     names = stage_names(metadata, processed.ticks)
     tracking = figures.tracking_errors(processed.ticks, names)
     steps("contractions")
-    metrics, contractions = stage_metrics(processed, names)
+    metrics, contractions = stage_metrics(processed, names, passive_stage, passive_diameter_um)
+    if not processed.sites.empty:
+        steps("propagation")
+    waves, per_stage, propagation_notes = stage_propagation(processed, names)
+    marks = operator_marks(events, processed)
     table = processed.fits_table
     made = table[table["success"].astype(bool)] if "success" in table else table
     fits = made[[c for c in FITS_COLUMNS if c in made]] if len(made) else made
@@ -585,16 +836,29 @@ def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunR
         run_dir=processed.run_dir,
         title=f"ELPS run report: {protocol.get('name', processed.run_dir.name)}",
         subtitle=symbols(str(protocol.get("description") or "")),
-        summary=run_summary(processed, metadata, names),
+        summary={**run_summary(processed, metadata, names), **measured_inputs(processed, metrics)},
         configuration=_configuration(metadata),
         warnings=tuple(map(symbols, quality_warnings(processed, metadata, events, tracking))),
-        notes=tuple(map(symbols, [*(processed.attrs.get("notes") or ()), *_note(contractions)])),
+        notes=tuple(
+            map(
+                symbols,
+                [
+                    *(processed.attrs.get("notes") or ()),
+                    *_note(contractions),
+                    *propagation_notes,
+                ],
+            )
+        ),
         tracking=tracking,
         metrics=metrics,
         contractions=contractions,
         fits=fits,
-        figures=tuple(_figures(processed, metadata, names, tracking, metrics, contractions)),
-        tables=tuple(_tables(processed, tracking, metrics, fits, len(table) - len(made))),
+        figures=tuple(
+            _figures(processed, metadata, names, tracking, metrics, contractions, waves, marks)
+        ),
+        tables=tuple(
+            _tables(processed, tracking, metrics, fits, len(table) - len(made), per_stage, marks)
+        ),
         settings=tables.configuration_table(
             _sections(metadata),
             "The recording's settings."
@@ -602,6 +866,9 @@ def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunR
             else "The resolved protocol's settings.",
         ),
         fits_not_made=len(table) - len(made),
+        propagation=waves,
+        propagation_stages=per_stage,
+        marks=marks,
     )
 
 
@@ -609,7 +876,8 @@ def build_run_report(processed: ProcessedRun, *, progress: bool = False) -> RunR
 class RunOutcome:
     """What processing and reporting one run left behind (small, picklable: the result of a
     Dask task): the run and its ``processed/`` folder, the report files, the metrics per
-    stage (``summarize_stages``) and the quality warnings."""
+    stage (``summarize_stages`` with the propagation's, :func:`with_propagation`) and the
+    quality warnings."""
 
     run_dir: Path
     processed_dir: Path
@@ -619,32 +887,126 @@ class RunOutcome:
     warnings: tuple[str, ...]
 
 
-def process_and_report(run_dir: str | Path, **options: Any) -> RunOutcome:
+PROPAGATION_METRICS = {"velocity_mm_s": "mm/s", "pacemaker_mm": "mm"}
+"""Columns of the propagation per stage the cohort compares beside the contraction metrics
+(:func:`with_propagation`), and their units."""
+METRICS_UNITS = {**SUMMARY_UNITS, **PROPAGATION_METRICS}
+"""Units of the per-stage metrics a :class:`RunOutcome` carries."""
+
+
+def with_propagation(metrics: pd.DataFrame, propagation_stages: pd.DataFrame) -> pd.DataFrame:
+    """The per-stage ``metrics`` with the stages' median propagation velocity and pacemaker
+    position (:data:`PROPAGATION_METRICS`; NaN where no contraction was timed), units in
+    ``.attrs["units"]``: what the cohort compares. Without sites, ``metrics`` as they are."""
+    if propagation_stages.empty or metrics.empty:
+        return metrics
+    out = metrics.copy()
+    for column in PROPAGATION_METRICS:
+        out[column] = propagation_stages[column].reindex(out.index)
+    out.attrs["units"] = {**metrics.attrs.get("units", {}), **PROPAGATION_METRICS}
+    return out
+
+
+def process_and_report(
+    run_dir: str | Path,
+    *,
+    passive_stage: str | None = None,
+    passive_diameter_um: float | None = None,
+    **options: Any,
+) -> RunOutcome:
     """Process a run (:func:`elps.processing.pipeline.process_run` with ``options``), write
-    its outputs and its report into ``RUN_DIR/processed/``."""
+    its outputs and its report into ``RUN_DIR/processed/`` (``passive_stage``,
+    ``passive_diameter_um``: :func:`build_run_report`)."""
     processed = process_run(run_dir, **{**options, "write": True})
-    report = write_run_report(processed, progress=options.get("progress", True))
+    report = write_run_report(
+        processed,
+        progress=options.get("progress", True),
+        passive_stage=passive_stage,
+        passive_diameter_um=passive_diameter_um,
+    )
     out = processed.run_dir / OUTPUT_DIR
     return RunOutcome(
         run_dir=processed.run_dir,
         processed_dir=out,
         html=out / HTML_NAME,
         pdf=out / PDF_NAME,
-        metrics=report.metrics,
+        metrics=with_propagation(report.metrics, report.propagation_stages),
         warnings=report.warnings,
     )
 
 
+def contraction_table(report: RunReport, processed: ProcessedRun) -> pd.DataFrame:
+    """The report's contractions, one row each: ``stage`` (of the onset; of the end-systole
+    when the onset was not seen), the columns of ``find_contractions`` and, with sites, the
+    propagation of the same contraction (``direction``, ``velocity_mm_s``,
+    ``velocity_se_mm_s``, ``pacemaker_mm``, ``n_sites``): the row of
+    :attr:`RunReport.propagation` whose end-systole is nearest, within :data:`MATCH_S`."""
+    c = report.contractions.copy()
+    if not len(c):
+        return c
+    names = stage_names(read_metadata(processed.run_dir), processed.ticks)
+    t = c["t_start"].fillna(c["t_min"]).to_numpy(float)
+    c.insert(0, "stage", [names[int(k)] for k in _stage_at(processed, t)])
+    waves = report.propagation
+    if len(waves):
+        joined = ["direction", "velocity_mm_s", "velocity_se_mm_s", "pacemaker_mm", "n_sites"]
+        right = waves[["t_min", *joined]].rename(columns={"t_min": "t_min_sites"})
+        order = np.argsort(c["t_min"].to_numpy(float), kind="stable")
+        merged = pd.merge_asof(
+            c.iloc[order].reset_index(drop=True),
+            right.sort_values("t_min_sites"),
+            left_on="t_min",
+            right_on="t_min_sites",
+            direction="nearest",
+            tolerance=MATCH_S,
+        )
+        c = merged.drop(columns="t_min_sites")
+        c["direction"] = c["direction"].fillna("")  # no contraction of the sites' trace near
+    return c
+
+
+def _write_csv(table: pd.DataFrame, path: Path) -> None:
+    """``table`` to ``path`` whole or not at all (a temporary file renamed)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        table.to_csv(tmp, index=False)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
+
+
 def write_run_report(
-    processed: ProcessedRun, out_dir: str | Path | None = None, *, progress: bool = False
+    processed: ProcessedRun,
+    out_dir: str | Path | None = None,
+    *,
+    progress: bool = False,
+    passive_stage: str | None = None,
+    passive_diameter_um: float | None = None,
 ) -> RunReport:
-    """Build the report and write ``report.html`` and ``report.pdf`` into ``out_dir``
-    (default ``RUN_DIR/processed``); returns the report. ``progress``: say the steps on
-    stderr."""
+    """Build the report and write ``report.html`` and ``report.pdf`` (and the contraction
+    tables, :data:`CONTRACTIONS_NAME`, :data:`PROPAGATION_NAME`) into ``out_dir`` (default
+    ``RUN_DIR/processed``); returns the report. ``progress``: say the steps on stderr.
+    ``passive_stage``, ``passive_diameter_um``: :func:`build_run_report`."""
     out = Path(out_dir) if out_dir is not None else processed.run_dir / OUTPUT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    report = build_run_report(processed, progress=progress)
+    report = build_run_report(
+        processed,
+        progress=progress,
+        passive_stage=passive_stage,
+        passive_diameter_um=passive_diameter_um,
+    )
     steps = Steps(processed.run_dir.name, progress)
+    contractions = contraction_table(report, processed)
+    _write_csv(contractions, out / CONTRACTIONS_NAME)
+    groups = {"contractions": (contractions, "contraction", CONTRACTION_UNITS)}
+    if len(report.propagation):
+        _write_csv(report.propagation, out / PROPAGATION_NAME)
+        _write_csv(report.propagation_stages.reset_index(), out / PROPAGATION_STAGES_NAME)
+        units = report.propagation.attrs.get("units", {})
+        groups["propagation"] = (report.propagation, "contraction", units)
+    if (out / NETCDF_NAME).is_file():  # the processing wrote its tables here
+        add_tables(out / NETCDF_NAME, groups)
     steps("writing report: HTML")
     write_html(report, out / HTML_NAME)
     steps("writing report: PDF")

@@ -18,6 +18,8 @@ PDF places the same figure on its pages). Inputs are the tables of
   (the panels of the quantities the run has: :func:`window_panels`).
 - :func:`fits_figure`: Fig. 8 -- trend fits over the windows they used.
 - :func:`contractions_figure`: the diameter trace with the detected contractions.
+- :func:`kymograph_figure`: the space-time map of the diameter at several sites along the
+  vessel, each contraction's arrivals and pacemaker.
 - :func:`cohort_figure`: Fig. 6b -- a value per vessel in two stages, mean ± SEM, paired p.
 """
 
@@ -34,7 +36,7 @@ from matplotlib.transforms import offset_copy
 
 from elps.errors import InputError
 from elps.reports import style
-from elps.reports.style import mathtext, quantity, styled, target, with_unit
+from elps.reports.style import mathtext, number, quantity, styled, target, with_unit
 
 MAX_PLOT_POINTS = 6000
 """Longest line drawn per trace: longer traces are plotted at every k-th sample (the
@@ -182,11 +184,12 @@ def tracking_figure(
     stage_names: Sequence[str],
     *,
     diameter_unit: str = "um",
+    marks: pd.DataFrame | None = None,
     fig: FigureBase | None = None,
 ) -> FigureBase:
     """Fig. 4/5 style: dP and Pavg reference vs measured (cmH2O), the inner (and outer, and
     true where known) diameter (``diameter_unit``) and the valve state against time (s),
-    the protocol's stages shaded and named."""
+    the protocol's stages shaded and named; operator ``marks`` (:func:`draw_marks`)."""
     fig = target(fig, 5.4)
     axes = fig.subplots(4, 1, sharex=True, height_ratios=(3, 3, 3, 1))
     s = _stride(len(ticks))
@@ -217,9 +220,41 @@ def tracking_figure(
     ax.set_yticks([0, 1], ["off", "on"])
     ax.set_ylabel("valve")
     _time_axes(axes, t[0] if t.size else 0.0, t[-1] if t.size else 0.0)
+    draw_marks(axes, marks)
     fig.align_ylabels(axes)
     _legend_above(fig, handles)
     return fig
+
+
+MARK_COLOR = "C4"
+"""Colour of the operator marks' lines and numbers."""
+
+
+def draw_marks(axes: Sequence[Axes], marks: pd.DataFrame | None) -> None:
+    """Operator marks (``marks``: ``t_s``, one row each, in order; e.g.
+    ``elps.reports.content.operator_marks``) as thin vertical lines across ``axes``, each
+    numbered at the top of the first (the number the marks table lists its note under).
+    Marks outside the axes' time range are left out."""
+    if marks is None or not len(marks):
+        return
+    lo, hi = axes[0].get_xlim()
+    for k, t in enumerate(marks["t_s"].to_numpy(float), 1):
+        if not lo <= t <= hi:
+            continue
+        for ax in axes:
+            ax.axvline(t, color=MARK_COLOR, lw=0.6, zorder=1.5, gid="mark")
+        axes[0].text(
+            t,
+            0.97,
+            str(k),
+            transform=axes[0].get_xaxis_transform(),
+            ha="center",
+            va="top",
+            fontsize=style.SMALL_PT,
+            color=MARK_COLOR,
+            bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+            gid="mark",
+        )
 
 
 def window_frequency(windows: pd.DataFrame, contractions: pd.DataFrame) -> np.ndarray:
@@ -244,12 +279,14 @@ def recording_figure(
     stage_names: Sequence[str],
     *,
     diameter_unit: str = "um",
+    marks: pd.DataFrame | None = None,
     fig: FigureBase | None = None,
 ) -> FigureBase | None:
     """A run without references (an imported recording): the outer and inner diameter
     (``diameters``: ``t_s``, ``outer_diameter``, ``inner_diameter``, in ``diameter_unit``)
     and, when the ticks have them, Pavg and dP (cmH2O) against time (s), the stages shaded
-    and named. Panels only of what has data; ``None`` when nothing has."""
+    and named, operator ``marks`` drawn (:func:`draw_marks`). Panels only of what has data;
+    ``None`` when nothing has."""
     columns = [
         (c, options)
         for c, options in (
@@ -285,6 +322,7 @@ def recording_figure(
     times = np.r_[diameters["t_s"].to_numpy(float), ticks["t_s"].to_numpy(float)]
     times = times[np.isfinite(times)]
     _time_axes(axes, times.min() if times.size else 0.0, times.max() if times.size else 0.0)
+    draw_marks(axes, marks)
     fig.align_ylabels(axes)
     if len(handles) > 1:
         _legend_above(fig, handles)
@@ -309,6 +347,7 @@ def windows_figure(
     contractions: pd.DataFrame | None = None,
     *,
     diameter_unit: str = "um",
+    marks: pd.DataFrame | None = None,
     fig: FigureBase | None = None,
 ) -> FigureBase | None:
     """Fig. 7 style: per window (at ``t_mid_s``) the mean flow ``Q_mean`` (µL/min, Eq. 9),
@@ -316,7 +355,8 @@ def windows_figure(
     Eq. 11), the contraction frequency per window (1/min, :func:`window_frequency`, when
     ``contractions`` are given), and the syringe positions x1, x2 (mm) with the valve state
     from the ticks. Only the panels of what the run has (:func:`window_panels`; the syringe
-    panel when the ticks have x1 and x2); ``None`` when it has none of them."""
+    panel when the ticks have x1 and x2); ``None`` when it has none of them. Operator
+    ``marks``: :func:`draw_marks`."""
     labels = {
         "Q_mean": quantity("Q_mean"),
         "inner_diameter": quantity("inner_diameter", diameter_unit),
@@ -354,6 +394,7 @@ def windows_figure(
     t0 = min(tt[0] if tt.size else np.inf, t[0] if t.size else np.inf)
     t1 = max(tt[-1] if tt.size else -np.inf, t[-1] if t.size else -np.inf)
     _time_axes(axes, t0, t1)
+    draw_marks(axes, marks)
     fig.align_ylabels(axes)
     _legend_above(fig, handles)
     return fig
@@ -444,13 +485,14 @@ def contractions_figure(
     stage_names: Sequence[str] = (),
     *,
     diameter_unit: str = "um",
+    marks: pd.DataFrame | None = None,
     fig: FigureBase | None = None,
 ) -> FigureBase:
     """The inner diameter trace (``diameter_unit`` against s) with each detected contraction
     (:func:`elps.metrics.contractions.find_contractions`): onset and EDD (triangle up),
     end-systole and ESD (triangle down), end of relaxation (bar); incomplete contractions
-    hollow. Stages shaded and named from ``ticks`` when given; the key is a legend above
-    the panel."""
+    hollow. Stages shaded and named from ``ticks`` when given; operator ``marks``
+    (:func:`draw_marks`); the key is a legend above the panel."""
     fig = target(fig, 2.7)
     ax = fig.subplots()
     style.style_axes(ax)
@@ -479,6 +521,7 @@ def contractions_figure(
     if t.size:
         ax.set_xlim(t[0], t[-1])
     _label_stages(ax, spans, stage_names, _width_in(fig))
+    draw_marks([ax], marks)
     ax.set_xlabel(quantity("t_s"))
     ax.set_ylabel(with_unit("inner diameter", diameter_unit))
     _legend_above(fig, handles)
@@ -532,4 +575,100 @@ def cohort_figure(
         ax.plot([0, 0, 1, 1], [top * 1.05, top * 1.08, top * 1.08, top * 1.05], color="k", lw=0.7)
         ax.text(0.5, top * 1.1, f"p = {p:.3g} (n = {len(wide)})", ha="center", fontsize=7)
         ax.set_ylim(top=top * 1.2)
+    return fig
+
+
+def _arrivals(waves: pd.DataFrame, n_sites: int) -> np.ndarray:
+    """(n_contractions, n_sites) half-depth arrival times (s) of a propagation table."""
+    return waves[[f"arrival_{k}" for k in range(n_sites)]].to_numpy(float).reshape(-1, n_sites)
+
+
+def _kymograph_panel(
+    ax: Axes,
+    time_s: np.ndarray,
+    position_mm: np.ndarray,
+    diameter: np.ndarray,
+    waves: pd.DataFrame,
+) -> object:
+    """The space-time map on ``ax``: one band per site (edges halfway between sites), with
+    the arrivals (dots) and the fitted pacemakers (crosses); returns the image."""
+    x = np.asarray(position_mm, float)
+    half = np.diff(x) / 2
+    edges = np.r_[x[0] - half[0], x[:-1] + half, x[-1] + half[-1]]
+    s = _stride(time_s.size)
+    image = ax.pcolormesh(
+        time_s[s], edges, diameter[:, s][:, :-1], shading="flat", cmap="viridis", rasterized=True
+    )
+    arrivals = _arrivals(waves, x.size)
+    for row in arrivals:
+        ax.plot(row, x, "o", ms=2.5, color="white", mec="k", mew=0.4)
+    timed = waves[waves["direction"].isin(["+x", "-x", "both"])]
+    ax.plot(timed["t_pacemaker_s"], timed["pacemaker_mm"], "x", ms=5, mew=1.2, color="C3")
+    ax.set_ylim(edges[0], edges[-1])
+    ax.set_ylabel(with_unit("position", "mm"))
+    return image
+
+
+@styled
+def kymograph_figure(
+    time_s: np.ndarray,
+    position_mm: np.ndarray,
+    diameter: np.ndarray,
+    waves: pd.DataFrame,
+    ticks: pd.DataFrame | None = None,
+    stage_names: Sequence[str] = (),
+    *,
+    diameter_unit: str = "um",
+    marks: pd.DataFrame | None = None,
+    fig: FigureBase | None = None,
+) -> FigureBase:
+    """Space-time map (kymograph) of the inner diameter (``diameter``: (n_sites, n_frames)
+    in ``diameter_unit``) at sites ``position_mm`` along the vessel against ``time_s``,
+    with each contraction's arrival at each site (dots) and its fitted pacemaker (cross, at
+    the wave's time there) from ``waves`` (:func:`elps.metrics.propagation.propagation`).
+    Top: the whole run, stages named from ``ticks``, operator ``marks`` (:func:`draw_marks`);
+    below, when a contraction was timed: the first one's wave close up, with its fitted
+    arrival line."""
+    t = np.asarray(time_s, float)
+    d = np.asarray(diameter, float)
+    x = np.asarray(position_mm, float)
+    timed = waves[waves["direction"].isin(["+x", "-x", "both"])] if len(waves) else waves
+    fig = target(fig, 4.6 if len(timed) else 2.5)
+    axes = fig.subplots(2 if len(timed) else 1, 1, squeeze=False)[:, 0]
+    for ax in axes:
+        style.style_axes(ax)
+    image = _kymograph_panel(axes[0], t, x, d, waves)
+    if t.size:
+        axes[0].set_xlim(t[0], t[-1])
+    spans = stage_spans(ticks) if ticks is not None else []
+    _label_stages(axes[0], spans, stage_names, _width_in(fig))
+    draw_marks(axes[:1], marks)
+    axes[-1].set_xlabel(quantity("t_s"))
+    fig.colorbar(image, ax=list(axes), label=with_unit("inner diameter", diameter_unit))
+    handles = [Line2D([], [], ls="none", marker="o", ms=3, color="white", mec="k", label="arrival")]
+    if len(timed):
+        handles.append(
+            Line2D([], [], ls="none", marker="x", ms=5, mew=1.2, color="C3", label="pacemaker")
+        )
+        wave = timed.iloc[0]
+        arrivals = _arrivals(timed.iloc[:1], x.size)[0]
+        lo, hi = np.nanmin(arrivals) - 1.0, np.nanmax(arrivals) + 1.0
+        near = (t >= lo) & (t <= hi)
+        _kymograph_panel(axes[1], t[near], x, d[:, near], timed.iloc[:1])
+        line = np.linspace(x[0], x[-1], 100)
+        axes[1].plot(
+            wave["t_pacemaker_s"] + np.abs(line - wave["pacemaker_mm"]) / wave["velocity_mm_s"],
+            line,
+            "--",
+            color="white",
+            lw=0.9,
+        )
+        axes[1].set_xlim(lo, hi)
+        axes[1].set_title(
+            f"contraction at {number(wave['t_min'])} s: {number(wave['velocity_mm_s'], 3)} ± "
+            f"{number(wave['velocity_se_mm_s'], 2)} mm/s, direction {wave['direction']}",
+            fontsize=style.SMALL_PT,
+        )
+        handles.append(Line2D([], [], ls="--", color="0.3", label="fitted wave"))
+    _legend_above(fig, handles)
     return fig

@@ -67,7 +67,8 @@ def process_runs(
     ``scheduler``: ``None`` for a new LocalCluster (``n_workers`` processes, default
     min(runs, CPUs), one thread each), an address for an existing cluster, ``"serial"`` for
     no Dask. ``options``: keyword arguments of :func:`elps.processing.pipeline.process_run`
-    (its own progress bar is off on the workers).
+    (its own progress bar is off on the workers) and of
+    :func:`elps.reports.content.process_and_report` (the passive diameter's source).
     """
     run_dirs = list(run_dirs)
     if scheduler == SERIAL or (scheduler is None and len(run_dirs) < 2):

@@ -154,6 +154,18 @@ def number(value: object, digits: int = 4) -> str:
     return str(value)
 
 
+def fixed(value: object, decimals: int) -> str:
+    """A table cell in fixed notation: ``decimals`` places, a true minus sign, ``–`` for NaN
+    (a column of such cells never mixes plain and exponent notation, as ``number`` does for
+    values below 1e-4)."""
+    if not isinstance(value, int | float | np.integer | np.floating) or isinstance(value, bool):
+        return number(value)
+    if not math.isfinite(value):
+        return "–"
+    shown = round(float(value), decimals) or 0.0  # no "−0.0000"
+    return f"{shown:.{decimals}f}".replace("-", "−")
+
+
 def styled(function: Callable[P, R]) -> Callable[P, R]:
     """Run ``function`` (one that builds a figure) under :data:`RC`: artists take their
     fonts and line widths when they are created."""

@@ -15,7 +15,7 @@ from typing import Any
 
 import pandas as pd
 
-from elps.reports.style import number, symbols, unit_symbol, with_unit
+from elps.reports.style import fixed, number, symbols, unit_symbol, with_unit
 
 NO_VALUE = "–"
 """Cell of a value that is not defined (NaN in the data)."""
@@ -73,6 +73,8 @@ METRIC_LABELS = {
     "D_min": "smallest diameter",
     "passive_diameter": "passive diameter",
     "tone": "tone = 1 − EDD / passive diameter",
+    "velocity_mm_s": "propagation velocity (median)",
+    "pacemaker_mm": "pacemaker position (median)",
 }
 """Row labels of the contraction metrics (``summarize_stages`` columns)."""
 
@@ -102,7 +104,9 @@ def metrics_table(metrics: pd.DataFrame, caption: str) -> Table:
             label += " ᵃ"
             if not notes:
                 notes.append(f"ᵃ Not computed: {NEEDS_PASSIVE}.")
-        rows.append((label, *(number(v) for v in values)))
+        # a stage's duration from its samples (5.9994 s at a camera clock's drift) to 3 digits
+        digits = 3 if name == "duration_s" else 4
+        rows.append((label, *(number(v, digits) for v in values)))
     if metrics.isna().to_numpy().any():
         notes.append(f"{NO_VALUE} no value: no contraction (or no complete one) in the stage.")
     groups: tuple[tuple[str, int], ...] = ()
@@ -128,7 +132,7 @@ def tracking_table(tracking: pd.DataFrame, caption: str, skip_s: float) -> Table
     for stage, row in tracking.iterrows():
         cells = [number(row["n_ticks"])]
         for q in ("dP", "Pavg"):
-            cells += [number(row[f"{q}_{k}_error"]) for k in ("mean", "rms", "max_abs")]
+            cells += [fixed(row[f"{q}_{k}_error"], 4) for k in ("mean", "rms", "max_abs")]
         rows.append(("whole run" if stage == "all" else str(stage), *cells))
     unit = unit_symbol("cmH2O")
     return Table(
@@ -181,6 +185,60 @@ def fits_table(fits: pd.DataFrame, caption: str, units: Mapping[str, str], not_m
     )
 
 
+def propagation_table(per_stage: pd.DataFrame, caption: str) -> Table:
+    """The contractions' propagation per stage (``elps.reports.content.stage_propagation``):
+    contractions timed and simultaneous, median velocity and its interquartile range, the
+    share of each direction and the median pacemaker position."""
+    rows = []
+    for stage, row in per_stage.iterrows():
+        rows.append(
+            (
+                str(stage),
+                number(row["n"]),
+                number(row["n_simultaneous"]),
+                number(row["velocity_mm_s"], 3),
+                number(row["velocity_iqr_mm_s"], 2),
+                *(number(100 * row[k], 3) for k in ("share_plus_x", "share_minus_x", "share_both")),
+                number(row["pacemaker_mm"], 3),
+            )
+        )
+    return Table(
+        caption=caption,
+        header=("stage", "timed", "at once", "median", "IQR", "+x", "−x", "both", "pacemaker"),
+        groups=(("", 3), ("velocity (mm/s)", 2), ("direction (% of timed)", 3), ("", 1)),
+        rows=tuple(rows),
+        notes=(
+            "Timed: contractions whose arrivals at 3 or more sites fit a wave; at once: the "
+            "tracked region contracted simultaneously as far as the arrivals resolve. "
+            "Direction +x: towards increasing position along the axis (away from the frame's "
+            "first column, or row); both: from a pacemaker between the sites. Pacemaker: "
+            "median position, mm from the frame's first column (row); at or beyond an end "
+            f"for waves from outside the field of view. {NO_VALUE}: no timed contraction.",
+        ),
+    )
+
+
+def marks_table(marks: pd.DataFrame, caption: str) -> Table:
+    """The operator's marks (``elps.reports.content.operator_marks``), numbered as the
+    figures' lines: time (s), stage, the note, and who made it."""
+    rows = tuple(
+        (
+            str(k),
+            number(round(float(mark["t_s"]), 2)),
+            str(mark["stage"]),
+            symbols(str(mark["note"])) or NO_VALUE,
+            str(mark["client"]) or NO_VALUE,
+        )
+        for k, (_, mark) in enumerate(marks.iterrows(), 1)
+    )
+    return Table(
+        caption=caption,
+        header=("mark", with_unit("time", "s"), "stage", "note", "who"),
+        rows=rows,
+        wrap=(3,),
+    )
+
+
 def pairs_table(pairs: Mapping[str, str], caption: str) -> Table:
     """Label-value pairs (the run summary) as a two-column table without a header."""
     return Table(
@@ -191,17 +249,72 @@ def pairs_table(pairs: Mapping[str, str], caption: str) -> Table:
     )
 
 
+SETTING_UNITS = (
+    ("_cmH2O_per_s", "cmH₂O/s"),
+    ("_um_per_px", "µm/px"),
+    ("_Pa_s2_per_m3", "Pa s²/m³"),
+    ("_Pa_s_per_m3", "Pa s/m³"),
+    ("_m3_per_Pa", "m³/Pa"),
+    ("_mm_s_per_V", "mm/s per V"),
+    ("_per_min_per_cmH2O", "min⁻¹ per cmH₂O"),
+    ("_um_per_min", "µm/min"),
+    ("_per_cmH2O", "per cmH₂O"),
+    ("_per_min", "min⁻¹"),
+    ("_dyn_cm2", "dyn/cm²"),
+    ("_kg_m3", "kg/m³"),
+    ("_mm_s", "mm/s"),
+    ("_Pa_s", "Pa s"),
+    ("_cmH2O", "cmH₂O"),
+    ("_mm2", "mm²"),
+    ("_psi", "psi"),
+    ("_ppm", "ppm"),
+    ("_counts", "counts"),
+    ("_hz", "Hz"),
+    ("_mm", "mm"),
+    ("_um", "µm"),
+    ("_px", "px"),
+    ("_V", "V"),
+    ("_s", "s"),
+)
+"""Unit suffixes of the configuration's field names (longest first) and how the settings
+table writes them."""
+
+
+_UNIT_WORDS = {"um": "µm", "uL": "µL", "cmH2O": "cmH₂O"}
+"""Unit names inside a setting's words, written with their symbols."""
+
+
+def _words(name: str) -> str:
+    return " ".join(_UNIT_WORDS.get(w, w) for w in name.strip("_").split("_") if w)
+
+
+def setting_label(key: str) -> str:
+    """A configuration field's name as the settings table shows it: words, its unit suffix
+    in parentheses (``passive_diameter_um`` -> ``passive diameter (µm)``; ``um_per_px`` ->
+    ``µm/px``); names with capitals (``Hp``, ``Q_diagonal``) keep their symbols."""
+    padded = "_" + key
+    for suffix, unit in SETTING_UNITS:
+        if padded.endswith(suffix):
+            words = _words(padded[: -len(suffix)])
+            return f"{words} ({unit})" if words else unit
+    return _words(padded)
+
+
 def _flatten(prefix: str, value: Any) -> list[tuple[str, str]]:
     if isinstance(value, Mapping):
-        return [pair for k, v in value.items() for pair in _flatten(f"{prefix}{k}.", v)]
+        return [
+            pair for k, v in value.items() for pair in _flatten(f"{prefix}{setting_label(k)}: ", v)
+        ]
+    label = prefix.removesuffix(": ")
     if isinstance(value, list | tuple):
-        return [(prefix.rstrip("."), ", ".join(number(v) for v in value))]
-    return [(prefix.rstrip("."), number(value))]
+        return [(label, ", ".join(number(v) for v in value))]
+    return [(label, number(value))]
 
 
 def configuration_table(sections: Mapping[str, Any], caption: str) -> Table:
     """The resolved configuration: one section heading per section (rig, vessel, ...), then
-    one row per setting (nested keys joined by dots) with its value."""
+    one row per setting (:func:`setting_label`; nested keys joined by colons) with its
+    value."""
     rows: list[tuple[str, ...]] = []
     for section, content in sections.items():
         rows.append((section,))

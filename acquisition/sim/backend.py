@@ -13,7 +13,7 @@ import numpy as np
 
 from elps.acquisition.backend import Backend, CameraFrame, RigReading
 from elps.acquisition.config import CameraConfig, RigConfig, VesselConfig
-from elps.acquisition.sim.camera import SimCamera
+from elps.acquisition.sim.camera import SimCamera, axial_positions_mm
 from elps.acquisition.sim.rig import (
     N_STATES,
     P1,
@@ -57,8 +57,8 @@ TRUTH_COLUMNS = (
 FRAME_TRUTH_COLUMNS = (
     Column("frame_index", "1", "camera frame counter"),
     Column("t_true_s", "s", "true exposure time"),
-    Column("outer_diameter", "um", "true outer diameter at exposure"),
-    Column("inner_diameter", "um", "true inner diameter at exposure"),
+    Column("outer_diameter", "um", "true outer diameter at exposure (travelling wave: median)"),
+    Column("inner_diameter", "um", "true inner diameter at exposure (travelling wave: median)"),
     Column("dropped", "1", "1 when the frame never reached the host"),
 )
 
@@ -87,6 +87,11 @@ class SimBackend(Backend):
             rig, self.tick_s, self.vessel.resistance_Pa_s_per_m3(), np.random.default_rng(rig_seq)
         )
         self.camera = SimCamera(camera, np.random.default_rng(cam_seq)) if camera.enabled else None
+        # a travelling wave is filmed column by column: the vessel's diameter at each
+        # column's axial position, the field of view centred on the vessel's middle
+        self._columns_mm = None
+        if self.camera is not None and np.isfinite(self.vessel.props.conduction_velocity_mm_s):
+            self._columns_mm = axial_positions_mm(camera, self.vessel.props.length_mm)
         self._cfg = rig
         self._tick = 0
         self._host_rng = np.random.default_rng(rig_seq.spawn(1)[0])
@@ -151,9 +156,17 @@ class SimBackend(Backend):
         while cam.next_exposure_true_s < t1:
             t = cam.next_exposure_true_s
             a = (t - t0) / self.tick_s
-            outer = d0[0] + a * (d1[0] - d0[0])
-            inner = d0[1] + a * (d1[1] - d0[1])
-            frame = cam.capture(t, outer, inner)
+            if self._columns_mm is None:
+                outer = d0[0] + a * (d1[0] - d0[0])
+                inner = d0[1] + a * (d1[1] - d0[1])
+                frame = cam.capture(t, outer, inner)
+            else:
+                outer_along = self.vessel.outer_diameter_along_um(self._columns_mm, t)
+                inner_along = self.vessel.inner_diameter_along_um(self._columns_mm, t)
+                frame = cam.capture(t, outer_along, inner_along)
+                # the truth of one diameter per frame: what scan lines across the whole
+                # field of view give, the median over its columns
+                outer, inner = float(np.median(outer_along)), float(np.median(inner_along))
             self._frame_truth.append(
                 np.array([frame.frame_index, t, outer, inner, float(frame.dropped)])
             )

@@ -312,11 +312,15 @@ class SimCamera:
         return self.clock.true_time_s(self._first_camera_s + self._frame_index * self.period_s)
 
     def capture(
-        self, t_true_s: float, outer_diameter_um: float, inner_diameter_um: float
+        self,
+        t_true_s: float,
+        outer_diameter_um: float | np.ndarray,
+        inner_diameter_um: float | np.ndarray,
     ) -> CameraFrame | None:
         """Expose the pending frame if it is due at ``t_true_s``; None if it is not due yet.
 
-        The diameters (µm) must be the vessel's true ones at :attr:`next_exposure_true_s`;
+        The diameters (µm) must be the vessel's true ones at :attr:`next_exposure_true_s`:
+        one each, or one per pixel along the axis (a travelling wave, :func:`render_frame`);
         the frame's ``t_true_s`` is that exposure instant. One frame per call.
         """
         t_exposure = self.next_exposure_true_s

@@ -209,18 +209,26 @@ class SimVessel:
             while self._history[0][0] < self.time_s - horizon:
                 self._history.popleft()
 
-    def inner_diameter_along_um(self, position_mm: np.ndarray) -> np.ndarray:
-        """Inner diameter (µm) now at axial positions (mm from the x = 0 end, clipped to the
-        vessel): the pacemaker's narrowing delayed by the conduction from it."""
+    def inner_diameter_along_um(
+        self, position_mm: np.ndarray, t_s: float | None = None
+    ) -> np.ndarray:
+        """Inner diameter (µm) at axial positions (mm from the x = 0 end, clipped to the
+        vessel): the pacemaker's narrowing delayed by the conduction from it. ``t_s``: the
+        time (s; default now), at most one tick back (a camera exposure within the last
+        tick), on the current resting diameter."""
         p = self.props
         x = np.clip(np.asarray(position_mm, dtype=float), 0.0, p.length_mm)
         if not self._history:
             return np.full(x.shape, self.inner_diameter_um)
+        t = self.time_s if t_s is None else t_s
         delay = np.abs(x - p.pacemaker_position * p.length_mm) / p.conduction_velocity_mm_s
         times, squeeze = np.array(self._history).T
-        return self._resting_um * (1 - np.interp(self.time_s - delay, times, squeeze))
+        return self._resting_um * (1 - np.interp(t - delay, times, squeeze))
 
-    def outer_diameter_along_um(self, position_mm: np.ndarray) -> np.ndarray:
-        """Outer diameter (µm) at axial positions, conserving the wall's area."""
-        inner = self.inner_diameter_along_um(position_mm)
+    def outer_diameter_along_um(
+        self, position_mm: np.ndarray, t_s: float | None = None
+    ) -> np.ndarray:
+        """Outer diameter (µm) at axial positions (and time ``t_s``), conserving the wall's
+        area."""
+        inner = self.inner_diameter_along_um(position_mm, t_s)
         return np.sqrt(inner**2 + 4 * self.props.wall_area_um2 / math.pi)

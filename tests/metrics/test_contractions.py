@@ -519,3 +519,27 @@ def test_traces_too_short_or_too_broken_for_a_contraction():
     broken[np.arange(300) % 10 >= 5] = np.nan  # 5 frames tracked, 5 not, ...
     with pytest.raises(InputError, match="diameter_um: no gap-free stretch"):
         find_contractions(broken, np.arange(300) * 0.1)
+
+
+def test_the_passive_diameter_follows_the_transmural_pressure_of_each_stage():
+    # a Ca-free stage sweeping Pavg 2-6 cmH2O: D = 600 + 20 (Pavg - 3) µm; then two active
+    # stages at 10 % tone, at Pavg 5 and 3 (no contraction: the mean diameter is the EDD)
+    t = np.arange(0, 90, 1 / 30)
+    stage = np.where(t < 30, 0, np.where(t < 60, 1, 2))
+    pavg = np.where(stage == 0, 2 + 4 * t / 30, np.where(stage == 1, 5.0, 3.0))
+    d = (600 + 20 * (pavg - 3)) * np.where(stage == 0, 1.0, 0.9)
+    d += np.random.default_rng(0).normal(0, 0.5, t.size)
+    names = ["ca_free", "high", "low"]
+    table = summarize_stages(d, t, stage, names, passive_stage="ca_free", pavg_cmH2O=pavg)
+    np.testing.assert_allclose(table.loc[["high", "low"], "passive_diameter"], [640, 600], atol=1)
+    np.testing.assert_allclose(table.loc[["high", "low"], "tone"], [0.1, 0.1], atol=0.003)
+    assert "fitted over Pavg" in table.attrs["passive_source"]
+    # without the pressures one passive diameter (the stage's mean) serves every stage: the
+    # tone of the high-pressure stage comes out wrong, as before
+    flat = summarize_stages(d, t, stage, names, passive_stage="ca_free")
+    assert flat["passive_diameter"].nunique() == 1
+    assert abs(flat.loc["high", "tone"] - 0.1) > 0.02 and abs(flat.loc["low", "tone"] - 0.1) > 0.02
+    assert "no pressures" in flat.attrs["passive_source"]
+    given = summarize_stages(d, t, stage, names, passive_diameter_um=600.0)
+    assert given.attrs["passive_source"] == "given: 600 µm at every Pavg"
+    assert summarize_stages(d, t, stage, names).attrs["passive_source"] == ""

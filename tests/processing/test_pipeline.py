@@ -19,7 +19,13 @@ from conftest import small_protocol
 import elps
 from elps.cli import process_main
 from elps.errors import InputError
-from elps.processing.pipeline import FitSpec, open_processed, process_run
+from elps.processing.pipeline import (
+    DEFAULT_SITES,
+    FitSpec,
+    frame_gap_limit_s,
+    open_processed,
+    process_run,
+)
 
 
 def _acquire(tmp, data):
@@ -104,6 +110,7 @@ def test_outputs_on_disk_match_the_tables(processed):
         "sync.json",
         "columns.json",
         "processed.nc",
+        "sites.csv",
     } <= names
     windows = pd.read_csv(out / "windows.csv")
     pd.testing.assert_frame_equal(windows, processed.windows, check_dtype=False, atol=1e-9)
@@ -118,13 +125,64 @@ def test_outputs_on_disk_match_the_tables(processed):
     sync = json.loads((out / "sync.json").read_text())
     assert sync["device"]["method"] == "lower" and sync["attrs"]["diameter_source"] == "video"
     tree = open_processed(processed.run_dir)
-    assert set(tree.children) == {"frames", "ticks", "windows", "fits"}
+    assert set(tree.children) == {"frames", "ticks", "windows", "fits", "sites"}
+    sites = tree["sites"].to_dataset()
+    assert sites["inner_diameter"].dims == ("site", "frame")
+    assert sites["inner_diameter"].attrs["units"] == "um"
+    assert sites.sizes == {"site": DEFAULT_SITES, "frame": len(processed.frames)}
+    np.testing.assert_allclose(sites["position_mm"], processed.attrs["sites"]["position_mm"])
+    on_disk = pd.read_csv(out / "sites.csv")
+    np.testing.assert_allclose(on_disk["inner_diameter"], processed.sites["inner_diameter"])
+    assert {c["name"] for c in columns["sites"]} == set(processed.sites.columns)
     w = tree["windows"].to_dataset()
     assert w["Q_mean"].attrs["units"] == "uL/min" and w.sizes["window"] == len(windows)
     np.testing.assert_allclose(w["Q_mean"].values, processed.windows["Q_mean"])
     assert tree["ticks"].to_dataset().sizes["time"] == len(processed.ticks)
     assert json.loads(tree.attrs["attrs"])["window_s"] == 2.0
     tree.close()
+
+
+def test_sites_along_the_vessel_are_tracked_in_every_frame(processed):
+    sites, frames, info = processed.sites, processed.frames, processed.attrs["sites"]
+    assert info["n_sites"] == DEFAULT_SITES and info["axis"] == "horizontal"
+    # 5 windows of 32 px tile the 160-px frame along the axis, at 3.5 µm/px
+    assert info["window_mm"] == pytest.approx(32 * 3.5e-3)
+    np.testing.assert_allclose(info["position_mm"], (16 + 32 * np.arange(5)) * 3.5e-3)
+    assert len(sites) == DEFAULT_SITES * len(frames)
+    d, t, x = processed.site_diameters()
+    assert d.shape == (DEFAULT_SITES, len(frames))
+    np.testing.assert_array_equal(t, frames["t_s"].to_numpy())
+    np.testing.assert_allclose(x, info["position_mm"])
+    # the simulated vessel contracts all at once here: every site sees the true diameter
+    error = d - frames["true_inner_diameter"].to_numpy()[None, :]
+    assert np.nanmedian(np.abs(error)) < 3.0 and np.isfinite(d).mean() > 0.99
+
+
+def test_sites_zero_tracks_none_and_too_few_sites_are_refused(video_run):
+    none = process_run(video_run, sites=0, window_s=2.0, progress=False, write=False)
+    assert none.sites.empty and none.attrs["sites"] == {}
+    assert none.site_diameters()[0].size == 0
+    for bad in (1, 2, -1, 2.5, True):
+        with pytest.raises(InputError, match="sites: expected 0"):
+            process_run(video_run, sites=bad, progress=False, write=False)
+
+
+def test_per_tick_diameter_bridges_the_frames_of_a_slow_camera(tmp_path):
+    assert frame_gap_limit_s(np.arange(0, 10, 1 / 30)) == 0.25
+    assert frame_gap_limit_s(np.arange(0, 10, 0.5)) == pytest.approx(1.25)
+    assert frame_gap_limit_s(np.array([1.0])) == 0.25
+    data = small_protocol(*STAGES, camera=True)
+    data["camera"].update(width_px=160, height_px=320, um_per_px=3.5, fps=2.0)
+    run = _acquire(tmp_path, data)
+    slow = process_run(run, window_s=2.0, sites=0, progress=False, write=False)
+    assert slow.attrs["max_frame_gap_s"] == pytest.approx(1.25, rel=0.01)
+    frames, ticks = slow.frames, slow.ticks
+    inside = (ticks["t_s"] >= frames["t_s"].min()) & (ticks["t_s"] <= frames["t_s"].max())
+    assert ticks.loc[inside, "inner_diameter"].notna().all()  # was NaN at 0.25 s
+    truth = np.interp(ticks.loc[inside, "t_s"], frames["t_s"], frames["true_inner_diameter"])
+    assert np.median(np.abs(ticks.loc[inside, "inner_diameter"] - truth)) < 3.0
+    strict = process_run(run, sites=0, max_frame_gap_s=0.25, progress=False, write=False)
+    assert strict.ticks["inner_diameter"].isna().all()  # the old limit: nothing bridged
 
 
 def test_run_without_camera_uses_the_truth_and_says_so(plain_run, caplog):

@@ -80,3 +80,26 @@ def test_runs_without_diameter_give_a_cohort_report_without_tests(tmp_path):
     assert report.stages is None and report.tests.empty and report.table.empty
     assert json.loads((tmp_path / "cohort_tests.json").read_text()) == []
     assert "no tests" in (tmp_path / "cohort_report.html").read_text()
+
+
+def test_the_cohort_compares_the_propagation_velocity_between_stages():
+    from elps.reports.cohort import cohort_table, cohort_tests
+    from elps.reports.content import with_propagation
+
+    metrics, per_vessel = {}, {"v1": (10.0, 7.0), "v2": (12.0, 8.5), "v3": (9.0, 7.5)}
+    for vessel, (no_flow, flow) in per_vessel.items():
+        stages = pd.Index(["no_flow", "flow"], name="stage")  # as summarize_stages has it
+        table = pd.DataFrame({"frequency": [no_flow / 2, flow / 3]}, index=stages)
+        propagation = pd.DataFrame(
+            {"velocity_mm_s": [no_flow, flow], "pacemaker_mm": [1.0, flow / 7]},
+            index=stages,
+        )
+        metrics[vessel] = with_propagation(table, propagation)
+    assert metrics["v1"].attrs["units"]["velocity_mm_s"] == "mm/s"
+    tests = cohort_tests(cohort_table(metrics), "no_flow", "flow")
+    row = tests.loc["velocity_mm_s"]
+    assert row["n"] == 3 and row["unit"] == "mm/s"
+    assert row["mean_difference"] == pytest.approx((3.0 + 3.5 + 1.5) / 3)
+    # without sites nothing is added, so camera-less cohorts compare what they did
+    plain = pd.DataFrame({"frequency": [6.0]}, index=["no_flow"])
+    assert list(with_propagation(plain, pd.DataFrame()).columns) == ["frequency"]

@@ -69,6 +69,8 @@ def test_tracking_the_video_is_a_bar_that_says_so(tmp_path, capsys):
     assert (
         err.index("synchronising clocks")
         < err.index("tracking diameter")
+        < err.index("run: tracking 5 sites along the vessel")
+        < err.index("run: tracking sites 5/5: 100%")
         < err.index("flow and shear")
     )
 
@@ -130,3 +132,17 @@ def test_dask_tasks_return_in_order_with_errors_and_serial_tables(runs, tmp_path
     on_disk = pd.read_csv(outcome.processed_dir / "windows.csv")
     np.testing.assert_array_equal(on_disk["Q_mean"], serial.windows["Q_mean"])
     assert list(outcome.metrics.index) == ["no_flow", "flow"]
+
+
+def test_sites_is_0_or_at_least_3_and_its_default_is_the_pipelines(runs, capsys):
+    from elps.cli.process import SITES_DEFAULT_TEXT
+    from elps.processing.pipeline import DEFAULT_SITES
+
+    assert SITES_DEFAULT_TEXT == str(DEFAULT_SITES)
+    for bad in ("2", "-1", "many"):
+        with pytest.raises(SystemExit) as exit_:
+            process_main([str(runs[0]), "--sites", bad])
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "--sites" in err
+    assert process_main([str(runs[0]), "--quiet", "--window-s", "2", "--sites", "0"]) == 0

@@ -383,3 +383,24 @@ def test_the_configuration_shows_the_controller_kind_the_run_used(written):
     controller = rows[rows.index(("controller",)) + 1 :]
     kind = next(value for setting, value in controller if setting == "kind")
     assert kind == f"{used} (auto)"  # the protocol leaves the kind to the run
+
+
+def test_the_settings_read_as_words_with_their_units():
+    assert tables.setting_label("passive_diameter_um") == "passive diameter (µm)"
+    assert tables.setting_label("leak_resistance_Pa_s_per_m3") == "leak resistance (Pa s/m³)"
+    assert tables.setting_label("frequency_per_min") == "frequency (min⁻¹)"
+    assert tables.setting_label("Hp") == "Hp" and tables.setting_label("fps") == "fps"
+    assert tables.setting_label("um_per_px") == "µm/px"
+    assert tables.setting_label("um_per_px_file") == "µm per px file"
+    assert tables.setting_label("sensor_drift_cmH2O_per_s") == "sensor drift (cmH₂O/s)"
+    table = tables.configuration_table(
+        {"vessel": {"length_mm": 5.0, "limits": {"max_waveform_hz": 5}}}, "c"
+    )
+    assert table.rows == (("vessel",), ("length (mm)", "5"), ("limits: max waveform (Hz)", "5"))
+
+
+def test_error_columns_keep_one_notation_and_durations_three_digits():
+    assert style.fixed(1.2e-5, 4) == "0.0000" and style.fixed(-3e-5, 4) == "0.0000"
+    assert style.fixed(-0.01234, 4) == "−0.0123" and style.fixed(float("nan"), 4) == "–"
+    metrics = pd.DataFrame({"duration_s": [5.9994, 45.49]}, index=["a", "b"])
+    assert tables.metrics_table(metrics, "m").rows[0][1:] == ("6", "45.5")

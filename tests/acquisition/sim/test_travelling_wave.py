@@ -73,3 +73,52 @@ def test_the_camera_renders_a_diameter_per_column():
         render_frame(600.0, np.full(100, 520.0), config=config, rng=rng)
     with pytest.raises(InputError, match="inner_diameter_um"):
         render_frame(np.full(320, 600.0), np.full(320, 620.0), config=config, rng=rng)
+
+
+def _outer_px_per_column(image: np.ndarray) -> np.ndarray:
+    """Outer diameter (px) in each column of a noise-free, evenly lit frame: from the first
+    to the last pixel darker than half-way between the background and the outer wall (the
+    edge's level; the lumen is brighter than that)."""
+    from elps.acquisition.sim.camera import BACKGROUND_GREY, WALL_OUTER_TRANSMISSION
+
+    dark = image < BACKGROUND_GREY * (1 + WALL_OUTER_TRANSMISSION) / 2
+    first = np.argmax(dark, axis=0)
+    last = image.shape[0] - 1 - np.argmax(dark[::-1], axis=0)
+    return (last - first + 1).astype(float)
+
+
+def test_the_sim_backend_films_the_wave_along_the_vessel():
+    from elps.acquisition.config import RigConfig
+    from elps.acquisition.sim.backend import SimBackend
+
+    camera = CameraConfig(
+        width_px=320, height_px=80, um_per_px=16.0, noise_sigma=0.0, lumen_texture=0.0,
+        illumination_gradient=0.0, drift_um_per_min=0.0, drop_probability=0.0,
+    )  # fmt: skip
+    vessel = VesselConfig(
+        conduction_velocity_mm_s=2.0, pacemaker_position=0.0, variability=0.0,
+        frequency_per_min=20.0,
+    )  # fmt: skip
+    backend = SimBackend(RigConfig(), vessel, camera, 300.0, seed=4)
+    backend.open()
+    columns = axial_positions_mm(camera, backend.vessel.props.length_mm)
+    spread = []  # largest difference of the outer diameter along the frame, px
+    medians = {}  # frame index -> median inner diameter along the field of view, µm
+    for _ in range(int(8 / backend.tick_s)):
+        backend.step(np.zeros(2), False)
+        for frame, _arrival in backend.take_frames():
+            t = frame.t_true_s
+            truth = backend.vessel.outer_diameter_along_um(columns, t) / camera.um_per_px
+            measured = _outer_px_per_column(frame.image)
+            np.testing.assert_allclose(measured, truth, atol=1.5)  # whole pixels, each edge
+            spread.append(truth.max() - truth.min())
+            inner = backend.vessel.inner_diameter_along_um(columns, t)
+            medians[frame.frame_index] = float(np.median(inner))
+    truth_rows = np.array(backend.take_frame_truth())
+    assert backend.vessel.contraction_count >= 1
+    # the wave takes 2.5 s to cross the 5-mm segment at 2 mm/s: mid-wave frames show it
+    assert max(spread) > 4.0
+    # one diameter per frame in the truth: the median along the field of view
+    index = truth_rows[:, 0].astype(int)
+    assert set(medians) == set(index)
+    np.testing.assert_allclose(truth_rows[:, 3], [medians[k] for k in index], rtol=1e-12)
