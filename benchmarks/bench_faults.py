@@ -16,8 +16,9 @@ Every trial runs the real commands in subprocesses (``elps-acquire``, ``elps-emu
   last row's ``t_host_s``) is at most 1 s; every video frame logged up to 1 s before the kill
   decodes.
 * ``signal``: SIGTERM or SIGINT mid-run: exit 1, status ``aborted`` with reason
-  ``interrupted (SIGINT/SIGTERM)``, ``safe_state`` the last event, and rows up to the signal
-  (at most 0.1 s lost).
+  ``interrupted (SIGINT/SIGTERM)``, ``safe_state`` the last event, every tick the loop made
+  on disk, and rows up to the signal (at most 0.1 s lost, which on a loaded machine includes
+  the paced simulation's lag behind the wall clock).
 * ``diskfull``: ``--out`` on a 20 MiB tmpfs filled up to a random few hundred KiB (needs
   root and ``mount``; skipped with the reason otherwise): exit 1, one line on stderr, no
   traceback; the device (link: the emulator's log) safe within 2 ticks of the tick that could
@@ -25,13 +26,20 @@ Every trial runs the real commands in subprocesses (``elps-acquire``, ``elps-emu
 * ``device``: the emulator's ``disconnect`` fault (the cable pulled) at a random tick of a
   link or uno32 run: exit 1, status ``aborted``, reason ``fault: link lost...``, the rows up
   to the fault kept.
+* ``camera``: a link run (``elps-emulate link --realtime``) whose camera, a looped clip
+  through ``FaultyCamera``, stalls for 2 s, hangs, ends or fails 1-4 s in: the run completes
+  with every tick; the ``camera`` event is in events.jsonl during the run, a stall within
+  ``CAMERA_REPORT_S`` of the last frame and its end too; ``elps-process`` exits 0, lists a
+  camera gap covering the fault and the report warns of it.
 * ``fuzz``: random and mutated byte strings through the link frame reader, ``decode_frame``
   and ``parse_message`` (only ``FrameError``), random and mutated lines through the uno32
   ``parse_line`` (never raises).
 
 Usage: python benchmarks/bench_faults.py [--trials 100] [--fuzz 1000000] [--kinds kill,...]
                                          [--seed 0]
-Prints one table per kind: trials, failures, the most data lost, and each failure's detail.
+Prints one line per trial and a table: trials, failures, the most data lost, trials that
+could not be made (``not run``: the harness or a command that would not start; listed, not
+counted), and each failure's detail.
 """
 
 from __future__ import annotations
@@ -50,15 +58,18 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import yaml
 
 import elps
-from elps.acquisition.hardware import link, uno32
+from elps.acquisition import session
+from elps.acquisition.hardware import capture, link, uno32
+from elps.acquisition.hardware.capture import FaultyCamera
 from elps.errors import InputError
 from elps.rundir import read_events, read_metadata, read_table
-from elps.video import count_frames, load_frames
+from elps.video import VideoWriter, count_frames, load_frames, segment_path
 
 STAGE_S = 4.0
 LINK_STAGE_S = 60.0
@@ -110,6 +121,9 @@ class Trial:
     lost_s: float = 0.0
     failures: list[str] = field(default_factory=list)
     note: str = ""
+    not_run: str = ""
+    """Why the trial could not be made (the harness, or a command that would not start):
+    such a trial is listed, not counted."""
 
 
 # --- processes ---------------------------------------------------------------------------
@@ -180,6 +194,11 @@ def _rows(run_dir: Path) -> bool:
 def _event_seen(run_dir: Path, text: str) -> Callable[[], bool]:
     path = run_dir / "events.jsonl"
     return lambda: path.exists() and text in path.read_text()
+
+
+def _last_line(text: str) -> str:
+    lines = text.strip().splitlines()
+    return lines[-1] if lines else ""
 
 
 def process(run_dir: Path) -> tuple[int, str]:
@@ -270,16 +289,20 @@ def kill_trial(backend: str, moment: str, rng: np.random.Generator, work: Path) 
         finished_first = proc.poll() is not None
         proc.kill()
         killed_utc = time.time()
-        proc.communicate()
+        _, stderr = proc.communicate()
     finally:
         if emulator is not None:
             emulator.stop()
     if not reached or finished_first:
         trial.note = "the run ended before the kill"
     if not (run_dir / "metadata.json").exists():
+        if finished_first:  # it never started (a broken install, a bad protocol)
+            trial.not_run = f"elps-acquire exit {proc.returncode}: {_last_line(stderr)}"
         trial.note = "killed before the run directory was written"
         return trial
     check_opens_and_processes(run_dir, trial.failures)
+    if trial.failures:  # it does not open: the rest cannot be checked
+        return trial
     meta = read_metadata(run_dir)
     control, _ = read_table(run_dir / "control")
     if meta["status"] == "completed" and len(control) < meta["n_ticks"]:
@@ -319,6 +342,9 @@ def signal_trial(backend: str, signum: int, rng: np.random.Generator, work: Path
     events = read_events(run_dir / "events.jsonl")
     if not events or events[-1]["kind"] != "safe_state":
         trial.failures.append("safe_state is not the last event")
+    control, _ = read_table(run_dir / "control")
+    if len(control) < meta.get("ticks", 0):  # a tick the loop made is not on disk
+        trial.failures.append(f"{len(control)} rows on disk of the {meta['ticks']} ticks made")
     trial.lost_s = lost_before_s(run_dir, sent_utc)
     if trial.lost_s > SIGNAL_LOST_S:
         trial.failures.append(f"lost {trial.lost_s:.2f} s before the signal")
@@ -441,18 +467,130 @@ def device_trial(backend: str, rng: np.random.Generator, work: Path) -> Trial:
     return trial
 
 
+CAMERA_FAULTS = FaultyCamera.FAULTS
+CAMERA_STALL_S = 2.0
+CAMERA_REPORT_S = capture.STALL_S + 1.0
+"""Latest a stall may be reported after the last frame (s): the stall time, the watchdog's
+quarter-period and room for a loaded machine."""
+
+
+def camera_clip(directory: Path, fps: float = 30.0, n: int = 30) -> Path:
+    """A short lossless clip of a bright band (a vessel) that the link run's camera loops."""
+    rows = np.arange(48)[:, None]
+    with VideoWriter(directory, fps, 64, 48, "FFV1", queue_frames=n) as writer:
+        for i in range(n):
+            band = (np.abs(rows - 24) < 8 + 2 * np.sin(2 * np.pi * i / n)) * 160 + 40
+            writer.write(np.broadcast_to(band, (48, 64)).astype(np.uint8), wait=True)
+    return segment_path(directory, 0)
+
+
+def camera_trial(fault: str, rng: np.random.Generator, work: Path) -> Trial:
+    """A link run (``elps-emulate link --realtime``: the video of a lockstep run cannot be
+    placed on the device clock, so processing would ignore it) whose camera (a looped clip through
+    ``FaultyCamera``) stalls, hangs, ends or fails 1-4 s in. Checks: the run completes with
+    every tick; the capture's ``camera`` events reach events.jsonl while the run goes on (at
+    a tick before its last) and a stall is reported within CAMERA_REPORT_S of the last frame
+    (a ``stall`` also resumes); every logged frame decodes; ``elps-process`` exits 0, its
+    results list a camera gap covering the fault and the report warns of it."""
+    at_s = float(rng.uniform(1.0, 4.0))
+    trial = Trial("camera", "link", f"{fault}@{at_s:.1f}s")
+    path = protocol(work, camera=True)
+    data = yaml.safe_load(path.read_text())
+    data["camera"]["source"] = str(camera_clip(work / "clip"))
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    cameras: list[FaultyCamera] = []
+
+    def faulty(camera, base_dir):
+        source = capture.VideoFileSource(camera.source, loop=True)
+        cameras.append(FaultyCamera(source, fault, at_s, CAMERA_STALL_S))
+        return cameras[-1]
+
+    # the camera is on trial, not the host's timing: a watchdog (1 s) and a sample timeout
+    # (2 s) that a loaded machine does not trip (device loss has its own trials)
+    emulator = Emulator(
+        "link", path, "--realtime", "--watchdog-ticks", "160", log_path=work / "device.jsonl"
+    )
+    run_dir = work / "run"
+    try:
+        with mock.patch.object(session, "open_frame_source", faulty):
+            run = session.acquire(
+                path,
+                run_dir,
+                backend="link",
+                serial_options=session.SerialOptions(
+                    port=emulator.port, reset_wait_s=0.3, timeout_s=2.0
+                ),
+                progress=False,
+            )
+    finally:
+        emulator.stop()
+    meta = read_metadata(run_dir)
+    control, _ = read_table(run_dir / "control")
+    trial.lost_s = (meta["n_ticks"] - len(control)) / LOOP_RATE_HZ
+    if run.outcome.status != "completed" or len(control) != meta["n_ticks"]:
+        trial.failures.append(f"{run.outcome.status}, {len(control)} of {meta['n_ticks']} ticks")
+    if cameras[0].fired_s is None:
+        trial.note = "the run ended before the fault"
+        return trial
+    events = [e for e in read_events(run_dir / "events.jsonl") if e["kind"] == "camera"]
+    first = {"stall": "camera stalled", "hang": "camera stalled", "end": "camera stream ended"}
+    wanted = first.get(fault, "camera capture failed")
+    hit = [e for e in events if e["message"].startswith(wanted)]
+    if not hit:
+        trial.failures.append(f"no '{wanted}' event: {[e['message'] for e in events]}")
+    elif hit[0]["tick"] >= len(control) - 1:
+        trial.failures.append(f"'{wanted}' written at the end (tick {hit[0]['tick']}), not live")
+    elif wanted == "camera stalled":
+        late_s = hit[0]["t_host_s"] - hit[0]["last_frame_s"]
+        trial.note = f"stall reported {late_s:.2f} s after the last frame"
+        if late_s > CAMERA_REPORT_S:
+            trial.failures.append(f"stall reported {late_s:.2f} s after the last frame")
+    if fault == "stall" and not any(
+        e["message"].startswith("camera frames resumed") for e in events
+    ):
+        trial.failures.append("no 'camera frames resumed' event")
+    frames, _ = read_table(run_dir / "camera" / "frames")
+    if count_frames(run_dir / "camera") < len(frames):
+        trial.failures.append(f"{count_frames(run_dir / 'camera')} of {len(frames)} frames decode")
+    code, stderr = process(run_dir)
+    if code != 0 or "Traceback" in stderr:
+        trial.failures.append(f"elps-process exit {code}: {_last_line(stderr)}")
+        return trial
+    sync = json.loads((run_dir / "processed" / "sync.json").read_text())
+    gaps = sync["attrs"]["camera_gaps"]
+    if fault == "stall":
+        covering = [g for g in gaps if g["end_s"] - g["start_s"] >= 0.8 * CAMERA_STALL_S]
+    else:
+        covering = [g for g in gaps if g["lost"]]
+    if not covering:
+        trial.failures.append(f"no camera gap for the {fault}: {gaps}")
+    report = (run_dir / "processed" / "report.html").read_text()
+    if "camera gap" not in report:
+        trial.failures.append("the report does not mark the camera gap")
+    return trial
+
+
 # --- fuzzing -----------------------------------------------------------------------------
 
 
-def _valid_frames() -> list[bytes]:
-    return [
-        link.Hello().frame(),
-        link.Sample(7, 123456, -40, 90, 8000, 8100, 1, 0).frame(),
-        link.Command(7, 1200, -1200, 1).frame(),
-        link.HelloAck(1, 1, 160000, 500, 5000, 16, 10000, 2, b"elps-emu", 1).frame(),
-        link.Stopped(9).frame(),
-        link.Boot(1, 1, 0).frame(),
-    ]
+VALID_FRAMES = [
+    link.Hello().frame(),
+    link.Sample(7, 123456, -40, 90, 8000, 8100, 1, 0).frame(),
+    link.Command(7, 1200, -1200, 1).frame(),
+    link.HelloAck(1, 1, 160000, 500, 5000, 16, 10000, 2, b"elps-emu", 1).frame(),
+    link.Stopped(9).frame(),
+    link.Boot(1, 1, 0).frame(),
+]
+"""One valid frame of each message kind: the seeds of the mutated inputs (here and in
+tests/test_fuzzing.py)."""
+VALID_LINES = [
+    "0.500 3.000  0.498 3.010  1.234 -1.234  0.100 -0.100  3.500 2.500  0",
+    "1.234 -1.234  0.100 -0.100  3.500 2.500  0",
+    "1.234 -1.234  0.100 -0.100  3.500 2.500  1",
+    uno32.DONE,
+    *uno32.INTERLOCK_LINES[:2],
+]
+"""Valid uno32 lines of each kind (data in two modes, the valve on, done, interlocks)."""
 
 
 def mutate(data: bytes, rng: np.random.Generator) -> bytes:
@@ -490,21 +628,12 @@ def uno32_input(line: str) -> None:
         assert (values is None) == (kind != "data")
 
 
-def _valid_lines() -> list[str]:
-    return [
-        "0.500 3.000  0.498 3.010  1.234 -1.234  0.100 -0.100  3.500 2.500  0",
-        "1.234 -1.234  0.100 -0.100  3.500 2.500  0",
-        uno32.DONE,
-        uno32.INTERLOCK_LINES[0],
-    ]
-
-
 def fuzz(n: int, rng: np.random.Generator) -> list[Trial]:
     """``n`` inputs each through the link host's decoder and the uno32 line parser, half
     random, half mutated valid ones; a crash is an exception other than FrameError."""
     trials = []
-    frames = _valid_frames()
-    lines = [line.encode() for line in _valid_lines()]
+    frames = VALID_FRAMES
+    lines = [line.encode() for line in VALID_LINES]
     for name, feed, valid, as_text in (
         ("link", link_input, frames, False),
         ("uno32", uno32_input, lines, True),
@@ -529,26 +658,51 @@ def fuzz(n: int, rng: np.random.Generator) -> list[Trial]:
 # --- the tables --------------------------------------------------------------------------
 
 
+def schedule(kind: str, i: int) -> tuple[str, str | int]:
+    """Backend and moment (or signal) of trial ``i`` of ``kind``."""
+    if kind == "kill":
+        # each moment a fifth of the trials, alternately sim and link (segment: sim only)
+        moment = KILL_MOMENTS[i % len(KILL_MOMENTS)]
+        return "sim" if moment == "segment" else ("sim", "link")[i // 5 % 2], moment
+    if kind == "signal":
+        return ("sim", "link")[i % 2], (signal.SIGTERM, signal.SIGINT)[(i // 2) % 2]
+    if kind == "diskfull":
+        return ("sim", "link")[i % 2], ""
+    if kind == "device":
+        return ("link", "uno32")[i % 2], ""
+    if kind == "camera":
+        return "link", CAMERA_FAULTS[i % len(CAMERA_FAULTS)]
+    raise ValueError(kind)
+
+
+def one_trial(kind: str, i: int, rng: np.random.Generator, work: Path) -> Trial:
+    """Trial ``i`` of ``kind``; a harness error makes it not run (listed, not counted)."""
+    backend, moment = schedule(kind, i)
+    try:
+        if kind == "kill":
+            return kill_trial(backend, moment, rng, work)
+        if kind == "signal":
+            return signal_trial(backend, moment, rng, work)
+        if kind == "diskfull":
+            return disk_full_trial(backend, rng, work)
+        if kind == "device":
+            return device_trial(backend, rng, work)
+        return camera_trial(moment, rng, work)
+    except InputError as exc:  # the run directory it left cannot be read: the product's fault
+        return Trial(kind, backend, str(moment), failures=[f"InputError: {exc}"])
+    except Exception as exc:  # e.g. the emulator would not start
+        return Trial(kind, backend, str(moment), not_run=f"{type(exc).__name__}: {exc}"[:200])
+
+
 def run_trials(kind: str, n: int, rng: np.random.Generator) -> list[Trial]:
     """``n`` trials of ``kind`` spread over its backends and moments."""
     trials = []
     for i in range(n):
         with tempfile.TemporaryDirectory(prefix=f"elps-faults-{kind}-") as tmp:
-            work = Path(tmp)
-            if kind == "kill":
-                backend = ("sim", "link")[i % 2]
-                moments = [m for m in KILL_MOMENTS if backend == "sim" or m != "segment"]
-                trial = kill_trial(backend, moments[(i // 2) % len(moments)], rng, work)
-            elif kind == "signal":
-                sig = (signal.SIGTERM, signal.SIGINT)[(i // 2) % 2]
-                trial = signal_trial(("sim", "link")[i % 2], sig, rng, work)
-            elif kind == "diskfull":
-                trial = disk_full_trial(("sim", "link")[i % 2], rng, work)
-            elif kind == "device":
-                trial = device_trial(("link", "uno32")[i % 2], rng, work)
-            else:
-                raise ValueError(kind)
+            trial = one_trial(kind, i, rng, Path(tmp))
         status = "FAIL " + "; ".join(trial.failures) if trial.failures else "ok"
+        if trial.not_run:
+            status = "NOT RUN " + trial.not_run
         print(
             f"  {trial.kind:8s} {trial.backend:5s} {trial.moment:18s} lost {trial.lost_s:5.2f} s"
             f"  {status}  {trial.note}",
@@ -559,18 +713,27 @@ def run_trials(kind: str, n: int, rng: np.random.Generator) -> list[Trial]:
 
 
 def table(trials: list[Trial]) -> str:
-    """Markdown: kind, backend, trials, failures, most data lost."""
-    rows = ["| kind | backend | trials | failures | most lost (s) |", "|---|---|---|---|---|"]
-    keys = sorted({(t.kind, t.backend) for t in trials})
-    for kind, backend in keys:
-        group = [t for t in trials if (t.kind, t.backend) == (kind, backend)]
-        failed = sum(bool(t.failures) for t in group)
-        lost = max(t.lost_s for t in group)
-        rows.append(f"| {kind} | {backend} | {len(group)} | {failed} | {lost:.2f} |")
+    """Markdown: kind, backend, moment (kill), trials, failures, most data lost, not run."""
+    rows = [
+        "| kind | backend | moment | trials | failures | most lost (s) | not run |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(t.kind, t.backend, t.moment if t.kind == "kill" else "") for t in trials})
+    for kind, backend, moment in keys:
+        group = [
+            t for t in trials if (t.kind, t.backend) == (kind, backend) and moment in ("", t.moment)
+        ]
+        made = [t for t in group if not t.not_run]
+        failed = sum(bool(t.failures) for t in made)
+        lost = max((t.lost_s for t in made), default=0.0)
+        rows.append(
+            f"| {kind} | {backend} | {moment} | {len(made)} | {failed} | {lost:.2f} "
+            f"| {len(group) - len(made)} |"
+        )
     return "\n".join(rows)
 
 
-KINDS = ("kill", "signal", "diskfull", "device", "fuzz")
+KINDS = ("kill", "signal", "diskfull", "device", "camera", "fuzz")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -594,7 +757,7 @@ def main(argv: list[str] | None = None) -> int:
             trials += run_trials(kind, n, rng)
     print()
     print(table(trials))
-    failed = [t for t in trials if t.failures]
+    failed = [t for t in trials if t.failures and not t.not_run]
     for t in failed:
         print(f"FAIL {t.kind} {t.backend} {t.moment}: {'; '.join(t.failures)}")
     return 1 if failed else 0

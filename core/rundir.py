@@ -31,13 +31,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from elps.errors import InputError
 from elps.files import read_json
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +189,8 @@ def read_table(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
     Returns the table and a {column: unit} map. A partial last record (a run killed while
     writing) is dropped with a warning.
     """
+    import pandas as pd  # ~0.2 s to import: writing a run does not need it
+
     path = Path(path)
     meta_path, bin_path = path.with_suffix(".json"), path.with_suffix(".bin")
     schema = read_json(meta_path, "table schema")
@@ -270,7 +274,6 @@ class RunWriter:
         self.metadata.update(
             format_version=FORMAT_VERSION, start_utc=utc_now(), status="running", reason=None
         )
-        write_json_atomic(self.run_dir / "metadata.json", self.metadata)
         (self.run_dir / "protocol.yaml").write_text(protocol_text)
         self.events = EventLog(self.run_dir / "events.jsonl")
         self.control = TableWriter(self.run_dir / "control", control_columns, "control stream")
@@ -285,6 +288,8 @@ class RunWriter:
             else None
         )
         self._tables = [t for t in (self.control, self.truth) if t is not None]
+        # last: a directory with metadata.json opens (a kill just before leaves no run)
+        write_json_atomic(self.run_dir / "metadata.json", self.metadata)
 
     def add_table(self, name: str, columns: Sequence[Column], description: str) -> TableWriter:
         """Open another table (e.g. ``camera/frames``) flushed and closed with the run."""

@@ -3,13 +3,27 @@ acquisitions started in a subprocess."""
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 import time
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 import yaml
+
+
+def benchmark(name: str) -> ModuleType:
+    """benchmarks/NAME.py as a module (benchmarks are scripts, not a package), loaded once:
+    tests that check a benchmark's trials, or share its inputs, use it."""
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # its dataclasses look their module up there
+        spec.loader.exec_module(module)
+    return sys.modules[name]
 
 
 @pytest.fixture

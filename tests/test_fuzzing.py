@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import small_protocol
+from conftest import benchmark, small_protocol
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -26,20 +26,9 @@ from elps.errors import InputError
 EXAMPLES = 10_000
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
 
-VALID_FRAMES = [
-    link.Hello().frame(),
-    link.Sample(7, 123456, -40, 90, 8000, 8100, 1, 0).frame(),
-    link.Command(7, 1200, -1200, 1).frame(),
-    link.HelloAck(1, 1, 160000, 500, 5000, 16, 10000, 2, b"elps-emu", 1).frame(),
-    link.Stopped(9).frame(),
-    link.Boot(1, 1, 0).frame(),
-]
-VALID_LINES = [
-    "0.500 3.000  0.498 3.010  1.234 -1.234  0.100 -0.100  3.500 2.500  0",
-    "1.234 -1.234  0.100 -0.100  3.500 2.500  1",
-    uno32.DONE,
-    uno32.INTERLOCK_LINES[1],
-]
+# the benchmark's seeds: one valid frame of each message kind, valid lines of each kind
+VALID_FRAMES = benchmark("bench_faults").VALID_FRAMES
+VALID_LINES = benchmark("bench_faults").VALID_LINES
 
 
 @st.composite

@@ -1,32 +1,25 @@
 """Reliability: what a run keeps when its disk fills up, and a few trials of each fault kind
 of benchmarks/bench_faults.py (kill -9 at random moments, SIGTERM/SIGINT, a full disk, a
-pulled serial cable), each checked as the benchmark checks it (docs/reliability.md)."""
+pulled serial cable, a camera that stalls or is lost), each checked as the benchmark checks
+it (docs/reliability.md)."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import benchmark
 
 from elps.rundir import Column, RunWriter, TableWriter, read_metadata, read_table
 
-ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = [Column("t", "s"), Column("v", "1")]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location(
-        "bench_faults", ROOT / "benchmarks" / "bench_faults.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return benchmark("bench_faults")
 
 
 def _full_disk(path: Path) -> None:
@@ -79,10 +72,30 @@ def test_a_metadata_write_on_a_full_disk_names_the_file_and_leaves_no_partial_fi
     assert not (tmp_path / "metadata.json").exists()
 
 
+def test_metadata_is_written_last_so_a_run_dir_that_has_it_opens(tmp_path, monkeypatch):
+    """Found by a kill trial (at the moment metadata.json appeared): a directory with
+    metadata.json but no control table did not open. The writer now creates every table
+    before metadata.json, so a kill just before it leaves no run at all."""
+    import elps.rundir
+
+    present = {}
+    write = elps.rundir.write_json_atomic
+
+    def spy(path, data):
+        if path.name == "metadata.json":
+            present.update({p.name: p.exists() for p in path.parent.glob("*")})
+        write(path, data)
+
+    monkeypatch.setattr(elps.rundir, "write_json_atomic", spy)
+    RunWriter(tmp_path / "run", {"n_ticks": 2}, "stages: []\n", COLUMNS, COLUMNS)
+    assert {"control.json", "control.bin", "truth.json", "events.jsonl"} <= set(present)
+
+
 # --- trials (benchmarks/bench_faults.py, a few each) --------------------------------------
 
 
 def _assert_ok(trial) -> None:
+    assert not trial.not_run, trial.not_run  # a trial the harness could not make proves nothing
     assert not trial.failures, (trial.kind, trial.backend, trial.moment, trial.failures)
 
 
@@ -142,3 +155,17 @@ def test_a_full_disk_stops_safe_within_two_ticks_with_one_line_and_exit_1(tmp_pa
 def test_a_pulled_cable_mid_run_is_safe_and_recorded(tmp_path, backend):
     trial = _bench().device_trial(backend, np.random.default_rng(9), tmp_path)
     _assert_ok(trial)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("fault", "seed"), [("stall", 11), ("hang", 12), ("end", 13), ("fail", 14)]
+)
+def test_a_camera_stall_or_loss_mid_run_is_recorded_live_and_marked_by_processing(
+    tmp_path, fault, seed
+):
+    """Control goes on (every tick), the stall or loss is an event written during the run
+    within a bound of the last frame, processing lists the gap and the report warns of it."""
+    trial = _bench().camera_trial(fault, np.random.default_rng(seed), tmp_path)
+    _assert_ok(trial)
+    assert trial.note != "the run ended before the fault"

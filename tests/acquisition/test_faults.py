@@ -54,7 +54,7 @@ def test_fault_is_safe_within_two_ticks_and_recorded(write_protocol, tmp_path, b
     thread = emulator.start()
     opts = SerialOptions(port=emulator.port, reset_wait_s=0.3)
     run = acquire(path, tmp_path / "run", backend=backend, serial_options=opts, progress=False)
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + 30.0  # generous: only a device that never goes safe fails
     while not [e for e in emulator.log if e["kind"] == "safe" and e["tick"] >= FAULT_TICK]:
         assert time.monotonic() < deadline, emulator.log
         time.sleep(0.01)

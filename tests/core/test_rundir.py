@@ -13,6 +13,7 @@ import pytest
 from conftest import small_protocol
 
 import elps
+from elps.acquisition.loop import CONTROL_COLUMNS
 from elps.errors import InputError
 from elps.rundir import Column, EventLog, TableWriter, read_events, read_metadata, read_table
 
@@ -89,22 +90,28 @@ def test_open_run_has_streams_units_truth_and_frames(write_protocol, tmp_path):
     assert (run.run_dir / "protocol.yaml").read_text() == path.read_text()
 
 
-def test_killed_process_leaves_a_readable_run_missing_at_most_a_second(
+def test_killed_process_leaves_a_readable_run_with_every_row_it_flushed(
     write_protocol, start_realtime_run, tmp_path
 ):
+    """Killed once 2 s of rows are on disk: the run opens with every row that was on disk
+    at the kill. (How much a kill loses, at most a flush interval, depends on the machine's
+    load: benchmarks/bench_faults.py measures it, tests/test_reliability.py checks it.)"""
     path = write_protocol(
         small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}, camera=True)
     )
     run_dir = tmp_path / "run"
-    proc, t_first = start_realtime_run(path, run_dir)
-    time.sleep(3.0)
+    row_bytes = 8 * len(CONTROL_COLUMNS)
+    proc, _ = start_realtime_run(path, run_dir)
+    deadline = time.monotonic() + 120
+    while (run_dir / "control.bin").stat().st_size < 2 * 160 * row_bytes:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    rows_on_disk = (run_dir / "control.bin").stat().st_size // row_bytes
     os.kill(proc.pid, signal.SIGKILL)
-    ran_s = time.monotonic() - t_first
     proc.wait()
     ds = elps.open_run(run_dir)
     assert ds.attrs["status"] == "running"  # it never got to say otherwise
-    recorded_s = ds.sizes["time"] / 160
-    assert ran_s - 1.0 <= recorded_s < 60
+    assert rows_on_disk <= ds.sizes["time"] < 60 * 160
     assert ds.sizes["frame"] > 0
     assert "true_dP" in ds
 

@@ -17,6 +17,7 @@ from elps.acquisition.config import CameraConfig
 from elps.acquisition.hardware import capture as capture_module
 from elps.acquisition.hardware.capture import (
     FRAME_COLUMNS,
+    FaultyCamera,
     FrameCounter,
     FrameRecorder,
     OpenCVSource,
@@ -88,13 +89,13 @@ def test_replay_gives_the_files_frames_on_its_timeline(clip):
 
 def test_replay_skips_the_frames_a_slow_reader_missed(clip):
     path, frames = clip
-    source = VideoFileSource(path)
+    source = VideoFileSource(path, loop=True)  # a loaded machine may sleep past the clip's end
     first, _ = source.read()
-    time.sleep(0.055)  # 5.5 periods at 100 fps
+    time.sleep(0.055)  # at least 5.5 periods at 100 fps
     later, _ = source.read()
     source.close()
     assert first.frame_index == 0 and later.frame_index >= 5
-    np.testing.assert_array_equal(later.image, frames[later.frame_index])
+    np.testing.assert_array_equal(later.image, frames[later.frame_index % len(frames)])
     assert later.camera_time_s == later.frame_index / 100.0
 
 
@@ -195,7 +196,8 @@ def _serial_run(backend, path, out, **options):
     else:
         emulator = Uno32Emulator(load_protocol(path), start_delay_s=0)
     thread = emulator.start()
-    opts = SerialOptions(port=emulator.port, reset_wait_s=0.3, **options)
+    # a generous sample timeout: a loaded machine's pause is not a lost device here
+    opts = SerialOptions(port=emulator.port, reset_wait_s=0.3, timeout_s=5.0, **options)
     try:
         return acquire(path, out, backend=backend, serial_options=opts, progress=False)
     finally:
@@ -275,3 +277,167 @@ def test_live_camera_on_the_sim_backend_is_refused(write_protocol, tmp_path, cli
     protocol = _protocol(write_protocol, {"source": "clip/video_0000.avi"})
     with pytest.raises(InputError, match="the sim backend films with its simulated camera"):
         acquire(protocol, tmp_path / "run", progress=False)
+
+
+# --- a camera that stalls, hangs, ends or fails mid-run ------------------------------------
+
+
+def wait_until(condition, timeout_s: float = 30.0) -> bool:
+    """Poll ``condition`` until it holds; False after ``timeout_s`` (generous: CI is slow)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+class GatedCamera:
+    """Frames only while the test opens the gate: each ``open(n)`` lets ``n`` frames out, at
+    once, and the camera then blocks again (stalls) until the next ``open``."""
+
+    fps, width_px, height_px = 30.0, W, H
+
+    def __init__(self) -> None:
+        self._allowed = threading.Semaphore(0)
+        self._index = 0
+        self._image = clip_frames(1)[0]
+        self.closed = threading.Event()
+
+    def open(self, n: int) -> None:
+        for _ in range(n):
+            self._allowed.release()
+
+    def read(self):
+        while not self._allowed.acquire(timeout=0.05):
+            if self.closed.is_set():
+                return None
+        self._index += 1
+        return CameraFrame(self._index - 1, float("nan"), 0.0, self._image, False), time.monotonic()
+
+    def close(self) -> None:
+        self.closed.set()
+
+
+def _capture(tmp_path, camera, stall_s: float):
+    recorder, table = _recorder(tmp_path)
+    t0 = time.monotonic()
+    thread = capture_module.CaptureThread(
+        camera, recorder, lambda: time.monotonic() - t0, stall_s=stall_s
+    )
+    return thread, table
+
+
+def _messages(events) -> list[str]:
+    return [message.split(":")[0].split(" after")[0] for _, message, _ in events]
+
+
+def test_a_stalled_camera_is_reported_once_per_stall_and_its_return_too(tmp_path, caplog):
+    """No frame for stall_s: one 'stalled' event (and a warning), however long the stall;
+    the next frame: 'resumed' with the gap. ``take_events`` hands out each event once."""
+    camera = GatedCamera()
+    thread, table = _capture(tmp_path, camera, stall_s=0.3)
+    with caplog.at_level(logging.WARNING):
+        thread.start()  # no frame yet: the camera stalls from the start
+        assert wait_until(lambda: len(thread.events) == 1)
+        first = thread.take_events()
+        assert _messages(first) == ["camera stalled"] and thread.take_events() == []
+        t_stall, _, fields = first[0]
+        assert t_stall >= 0.3 and fields["frames"] == 0
+        time.sleep(0.6)  # twice the stall time more: still one stall, not one per check
+        assert thread.events == first
+        camera.open(5)
+        assert wait_until(lambda: len(thread.events) == 2)
+        t_resume, message, fields = thread.events[1]
+        assert message.startswith("camera frames resumed") and fields["gap_s"] >= 0.9
+        assert t_resume > t_stall and fields["frames"] >= 1
+        assert wait_until(lambda: len(thread.events) == 3)  # gate shut again: a second stall
+    assert _messages(thread.take_events()) == ["camera frames resumed", "camera stalled"]
+    assert thread.events[2][2]["frames"] == 5 and thread.events[2][2]["last_frame_s"] > t_stall
+    camera.close()  # switched off while stalled: lost for good, no stall after it
+    thread.stop()
+    table.close()
+    assert _messages(thread.take_events()) == ["camera stream ended"]
+    assert caplog.text.count("camera stalled") == 2 and "camera frames resumed" in caplog.text
+
+
+def test_a_camera_that_keeps_delivering_is_never_reported_stalled(tmp_path, clip):
+    path, frames = clip
+    camera = FaultyCamera(VideoFileSource(path, loop=True), "stall", at_s=1e9)
+    thread, table = _capture(tmp_path, camera, stall_s=0.5)
+    thread.start()
+    assert wait_until(lambda: thread.recorder.stored >= 100)  # 1 s of frames at 100 fps
+    thread.stop()
+    table.close()
+    assert thread.events == []
+
+
+@pytest.mark.parametrize(
+    ("fault", "first"),
+    [
+        ("end", "camera stream ended"),
+        ("fail", "camera capture failed: OSError: camera unplugged (injected fault)"),
+        ("hang", "camera stalled"),
+    ],
+)
+def test_a_lost_camera_is_reported_once_and_not_as_a_stall(tmp_path, clip, fault, first):
+    """The stream ended or failed: the camera is lost for good, one event, no stall after it;
+    a hung camera is a stall that never ends."""
+    path, frames = clip
+    camera = FaultyCamera(VideoFileSource(path, loop=True), fault, at_s=0.2)
+    thread, table = _capture(tmp_path, camera, stall_s=0.2)
+    thread.start()
+    assert wait_until(lambda: camera.fired_s is not None and thread.events)
+    time.sleep(0.5)  # time for a (wrong) stall event to follow
+    thread.stop()
+    table.close()
+    assert len(thread.events) == 1 and thread.events[0][1].startswith(first)
+    assert thread.events[0][2]["frames"] == thread.recorder.stored > 0
+
+
+def test_faulty_camera_passes_frames_until_its_fault(clip):
+    path, frames = clip
+    camera = FaultyCamera(VideoFileSource(path), "end", at_s=0.05)
+    got = []
+    while (item := camera.read()) is not None:
+        got.append(item[0].frame_index)
+    assert camera.fired_s is not None and 0 < len(got) < len(frames)
+    assert got == list(range(got[0], got[0] + len(got)))
+    with pytest.raises(ValueError, match="fault: expected one of stall, hang, end, fail"):
+        FaultyCamera(VideoFileSource(path), "melt", at_s=0)
+
+
+@pytest.mark.parametrize(("fault", "first"), [("hang", "camera stalled"), ("end", "camera stream")])
+def test_camera_events_reach_the_event_log_while_the_run_goes_on(
+    write_protocol, tmp_path, clip, monkeypatch, fault, first
+):
+    """A camera that hangs or ends at once: the run completes with every tick, and the
+    capture's event is in events.jsonl at a tick before the last (written live, not at the
+    run's end)."""
+    path, _ = clip
+    monkeypatch.setattr(capture_module, "STALL_S", 0.05)
+    monkeypatch.setattr(capture_module, "STOP_TIMEOUT_S", 0.1)
+    cameras = []
+
+    def faulty(camera, base_dir):
+        cameras.append(FaultyCamera(VideoFileSource(path, loop=True), fault, at_s=0.0))
+        return cameras[-1]
+
+    monkeypatch.setattr(elps.acquisition.session, "open_frame_source", faulty)
+    protocol = write_protocol(
+        {
+            "name": "camera",
+            "seed": 4,
+            "camera": {"enabled": True, "codec": "FFV1", "source": "any"},
+            "controller": {"model": "rig"},
+            "stages": [{"name": "flow", "duration_s": 20, "dP": 1.0, "Pavg": 3}],
+        }
+    )
+    run = _serial_run("link", protocol, tmp_path / "run")
+    cameras[0].close()
+    assert run.outcome.status == "completed" and run.outcome.ticks == 20 * 160
+    events = [json.loads(x) for x in (run.run_dir / "events.jsonl").read_text().splitlines()]
+    camera_events = [e for e in events if e["kind"] == "camera"]
+    assert len(camera_events) == 1 and camera_events[0]["message"].startswith(first)
+    assert camera_events[0]["tick"] < run.outcome.ticks - 1
+    assert events[-1]["kind"] == "safe_state"
