@@ -9,11 +9,26 @@ The stage/waveform schema that uses these sections lives in ``elps.acquisition.p
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    PositiveInt,
+    ValidationInfo,
+    model_validator,
+)
 
 from elps.acquisition.control.offset_free import DEFAULT_DISTURBANCE_QN
+from elps.acquisition.waveforms import field_error
+from elps.errors import InputError
+from elps.rundir import read_metadata
+from elps.scale import load_scale
 
 
 class _Section(BaseModel):
@@ -44,7 +59,12 @@ class RigConfig(_Section):
     valve_switch_time_s: float = Field(0.02, ge=0)
     sensor_range_psi: PositiveFloat = 1.0
     sensor_noise_counts: float = Field(1.5, ge=0)
-    sensor_offset_cmH2O: tuple[float, float] = (0.0, 0.0)
+    sensor_offset_cmH2O: tuple[float, float] = Field(
+        (0.0, 0.0), description="each sensor reads this much above the true pressure, cmH2O"
+    )
+    sensor_drift_cmH2O_per_s: tuple[float, float] = Field(
+        (0.0, 0.0), description="each sensor's offset grows by this per second of true time"
+    )
     encoder_resolution_um: PositiveFloat = 0.5
     dac_bits: PositiveInt = 16
     dac_range_V: PositiveFloat = 10.0
@@ -97,7 +117,12 @@ class CameraConfig(_Section):
     fps: PositiveFloat = 30.0
     width_px: PositiveInt = 640
     height_px: PositiveInt = 480
-    um_per_px: PositiveFloat = 2.0
+    um_per_px: PositiveFloat = Field(
+        2.0, description="µm per pixel, or the path of a scale file from elps-calibrate-scale"
+    )
+    um_per_px_file: str | None = Field(
+        None, description="the scale file um_per_px was read from (absolute once resolved)"
+    )
     vessel_axis: Literal["horizontal", "vertical"] = "horizontal"
     noise_sigma: float = Field(3.0, ge=0, description="grey levels")
     blur_sigma_px: float = Field(1.0, ge=0)
@@ -110,6 +135,43 @@ class CameraConfig(_Section):
     drop_probability: float = Field(0.002, ge=0, lt=1)
     codec: Literal["Y800", "HFYU", "FFV1", "MJPG"] = "Y800"
     segment_s: PositiveFloat = 60.0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _scale_from_file(cls, data: Any, info: ValidationInfo) -> Any:
+        """``um_per_px: FILE`` (relative to the protocol file) reads the value from a scale
+        calibration file (``elps.scale``); the resolved section keeps both the value and the
+        file's absolute path in ``um_per_px_file``, so that it parses back the same."""
+        if not isinstance(data, dict):
+            return data
+        given = data.get("um_per_px")
+        file = data.get("um_per_px_file")
+        if isinstance(given, str):
+            if file is not None and file != given:
+                raise field_error(
+                    "um_per_px",
+                    f"the file {given!r} and um_per_px_file {file!r}; expected one of the two",
+                )
+            file, given = given, None
+        if file is None:
+            return data
+        if not isinstance(file, str) or not file:
+            raise field_error("um_per_px_file", f"got {file!r}; expected the path of a file")
+        base_dir = Path((info.context or {}).get("base_dir") or Path.cwd())
+        path = (base_dir / file).resolve()
+        try:
+            scale = load_scale(path)
+        except InputError as exc:
+            raise field_error("um_per_px", str(exc)) from None
+        if given is not None and not (
+            isinstance(given, int | float) and math.isclose(given, scale.um_per_px, rel_tol=1e-12)
+        ):
+            raise field_error(
+                "um_per_px",
+                f"{given!r} but the scale file {path} says {scale.um_per_px!r}; expected one of "
+                "the two (um_per_px: FILE reads the value from the file)",
+            )
+        return {**data, "um_per_px": scale.um_per_px, "um_per_px_file": str(path)}
 
 
 class ControllerConfig(_Section):
@@ -169,3 +231,85 @@ class SafetyConfig(_Section):
     stroke_limit_mm: PositiveFloat = 30.0
     pressure_limit_cmH2O: PositiveFloat = 60.0
     max_waveform_hz: PositiveFloat = 5.0
+
+
+class ZeroingConfig(_Section):
+    """Zeroing of the pressure sensors before the first control tick
+    (``elps.acquisition.zeroing``; docs/protocols.md, "Sensor zeroing").
+
+    ``enabled``: with both drives at 0 V and the valve released, read p1 and p2 for
+    ``duration_s`` while both sides are open to ``level_cmH2O``; refuse the run if a reading
+    is unstable (its scatter about a fitted line above ``max_std_cmH2O``, or that line moving
+    by more than ``max_drift_cmH2O`` over the window) or its offset (mean - level) is larger
+    than ``max_offset_cmH2O``; otherwise subtract the offsets from every reading of the run.
+    ``offsets_cmH2O`` (or ``offsets_from``, a run directory whose zeroing measured them,
+    relative to the protocol file) applies stored offsets without measuring.
+    """
+
+    enabled: bool = False
+    duration_s: float = Field(2.0, ge=0.1, le=600, description="how long to read, s")
+    level_cmH2O: float = Field(0.0, description="the level both sides are open to, cmH2O")
+    max_std_cmH2O: PositiveFloat = 0.1
+    max_drift_cmH2O: PositiveFloat = 0.1
+    max_offset_cmH2O: PositiveFloat = 5.0
+    offsets_cmH2O: tuple[float, float] | None = Field(
+        None, description="stored offsets of p1, p2 to subtract without measuring, cmH2O"
+    )
+    offsets_from: str | None = Field(
+        None, description="a run directory (or its metadata.json) whose measured offsets to use"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self, info: ValidationInfo) -> ZeroingConfig:
+        if self.enabled and (self.offsets_cmH2O is not None or self.offsets_from is not None):
+            key = "offsets_cmH2O" if self.offsets_cmH2O is not None else "offsets_from"
+            raise field_error(
+                key,
+                "stored offsets given while enabled: true measures them; expected one of the "
+                "two (enabled: false to apply stored offsets)",
+            )
+        if self.offsets_from is not None:
+            base_dir = Path((info.context or {}).get("base_dir") or Path.cwd())
+            path = (base_dir / self.offsets_from).resolve()
+            try:
+                offsets = offsets_of_run(path)
+            except InputError as exc:
+                raise field_error("offsets_from", str(exc)) from None
+            if self.offsets_cmH2O is not None and not np.allclose(
+                self.offsets_cmH2O, offsets, rtol=0, atol=1e-9
+            ):
+                raise field_error(
+                    "offsets_cmH2O",
+                    f"{list(self.offsets_cmH2O)} but offsets_from {path} holds "
+                    f"{list(offsets)}; expected one of the two",
+                )
+            # the resolved form names the file and carries the values it held
+            object.__setattr__(self, "offsets_from", str(path))
+            object.__setattr__(self, "offsets_cmH2O", offsets)
+        if self.offsets_cmH2O is not None:
+            worst = max(abs(v) for v in self.offsets_cmH2O)
+            if not np.isfinite(worst) or worst > self.max_offset_cmH2O:
+                raise field_error(
+                    "offsets_cmH2O",
+                    f"{list(self.offsets_cmH2O)} cmH2O; expected finite offsets of at most "
+                    f"max_offset_cmH2O = {self.max_offset_cmH2O:g} cmH2O",
+                )
+        return self
+
+
+def offsets_of_run(path: Path) -> tuple[float, float]:
+    """The sensor offsets (p1, p2; cmH2O) a run's zeroing measured: ``path`` is its run
+    directory or its metadata.json. InputError naming the file if it has none."""
+    run_dir = path.parent if path.name == "metadata.json" else path
+    metadata = read_metadata(run_dir)
+    offsets = metadata.get("sensor_offsets_cmH2O")
+    if (
+        not isinstance(offsets, list)
+        or len(offsets) != 2
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in offsets)
+    ):
+        raise InputError(
+            f"{run_dir / 'metadata.json'}: sensor_offsets_cmH2O is {offsets!r}; expected the "
+            "two offsets (cmH2O) of a run that zeroed its sensors (zeroing.enabled: true)"
+        )
+    return float(offsets[0]), float(offsets[1])

@@ -1,10 +1,11 @@
 """Protocols: the YAML files that say what a run does, stage by stage.
 
 A protocol names the run, the backend and the configuration sections of
-``elps.acquisition.config`` (rig, vessel, camera, controller, safety), and lists stages, each
-with a duration and two reference waveforms (``elps.acquisition.waveforms``): the pressure
-gradient dP = P1 - P2 and the mean transmural pressure Pavg = (P1 + P2) / 2, in cmH2O, that the
-MPC tracks (y = [dP, Pavg] of Eq. 1). The format is described key by key in docs/protocols.md.
+``elps.acquisition.config`` (rig, vessel, camera, controller, safety, zeroing), and lists
+stages, each with a duration and two reference waveforms (``elps.acquisition.waveforms``): the
+pressure gradient dP = P1 - P2 and the mean transmural pressure Pavg = (P1 + P2) / 2, in cmH2O,
+that the MPC tracks (y = [dP, Pavg] of Eq. 1). The format is described key by key in
+docs/protocols.md.
 
 A bad protocol is refused before anything moves: ``load_protocol`` and ``parse_protocol`` raise
 ``ProtocolError`` (an ``elps.errors.InputError``) listing every problem found, each with the
@@ -44,6 +45,7 @@ from elps.acquisition.config import (
     RigConfig,
     SafetyConfig,
     VesselConfig,
+    ZeroingConfig,
 )
 from elps.acquisition.waveforms import (
     TABLE_ENERGY_FRACTION,
@@ -134,6 +136,7 @@ class Protocol(BaseModel):
     camera: CameraConfig = Field(default_factory=CameraConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    zeroing: ZeroingConfig = Field(default_factory=ZeroingConfig)
     stages: tuple[Stage, ...] = Field(min_length=1)
 
     _source: str = PrivateAttr("<python>")

@@ -7,6 +7,7 @@ import logging
 import math
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -18,7 +19,12 @@ import elps
 from elps.acquisition.backend import Backend
 from elps.acquisition.control.delay import CommandDelay
 from elps.acquisition.control.design import Design, design, load_gains
-from elps.acquisition.control.kinds import build_controller, controller_metadata, resolve_kind
+from elps.acquisition.control.kinds import (
+    build_controller,
+    controller_metadata,
+    resolve_kind,
+    run_settings,
+)
 from elps.acquisition.control.model import (
     StateSpaceModel,
     load_model,
@@ -35,7 +41,7 @@ from elps.acquisition.hardware.capture import (
 )
 from elps.acquisition.hardware.link import LinkBackend
 from elps.acquisition.hardware.uno32 import Uno32Backend, Uno32Port, run_board_mpc
-from elps.acquisition.loop import CONTROL_COLUMNS, RunOutcome, run_protocol
+from elps.acquisition.loop import CONTROL_COLUMNS, INTERRUPTED, RunOutcome, run_protocol
 from elps.acquisition.protocol import (
     Protocol,
     References,
@@ -48,7 +54,14 @@ from elps.acquisition.sim.backend import FRAME_READOUT_S, SimBackend
 from elps.acquisition.sim.rig import leak_travel_mm, linear_model
 from elps.acquisition.sim.vessel import draw_vessel, poiseuille_resistance
 from elps.acquisition.waveforms import Table
+from elps.acquisition.zeroing import (
+    check_zeroing_backend,
+    with_zeroing,
+    zeroing_metadata,
+    zeroing_ticks,
+)
 from elps.errors import InputError
+from elps.live import LivePublisher
 from elps.rundir import RunWriter
 from elps.video import VideoWriter
 
@@ -123,7 +136,8 @@ def resolve_design(protocol: Protocol, backend: str) -> Design:
 
     Loaded gains must be for the protocol's ``loop_rate_hz`` and ``controller.Hp``; they carry
     their own model, weights and observer, so the protocol's ``model``, ``Q_diagonal``,
-    ``R_diagonal``, ``kalman_Qn`` and ``kalman_Rn`` are then not used.
+    ``R_diagonal``, ``kalman_Qn`` and ``kalman_Rn`` are then not used, and the file's kind and
+    disturbance model rule (``control.kinds.resolve_kind``, ``run_settings``).
     """
     path = gains_path(protocol)
     if path is None:
@@ -256,6 +270,30 @@ def _warn_leak_travel(protocol: Protocol, refs: References) -> None:
         )
 
 
+def _open_live(
+    run_dir: Path, writer: RunWriter, live: bool, on_run_dir: Callable[[Path], None] | None
+) -> LivePublisher | None:
+    """The live feed of the run (``live.json`` in ``run_dir``) when ``live``, then
+    ``on_run_dir(run_dir)``; if either fails, the run is finished as aborted (saying why)
+    before the error goes on."""
+    publisher = None
+    try:
+        publisher = LivePublisher.open(run_dir) if live else None
+        if on_run_dir is not None:
+            on_run_dir(run_dir)
+    except BaseException as exc:
+        if publisher is not None:
+            publisher.close()
+        reason = (
+            INTERRUPTED
+            if isinstance(exc, KeyboardInterrupt)
+            else f"error before the first tick: {type(exc).__name__}: {exc}"
+        )
+        writer.finish("aborted", reason, ticks=0)
+        raise
+    return publisher
+
+
 def acquire(
     protocol_path: str | Path,
     out: str | Path | None = None,
@@ -266,6 +304,8 @@ def acquire(
     progress: bool = True,
     serial_options: SerialOptions | None = None,
     command_delay_ticks: int | None = None,
+    live: bool = False,
+    on_run_dir: Callable[[Path], None] | None = None,
 ) -> Acquisition:
     """Run a protocol and write its run directory.
 
@@ -277,6 +317,12 @@ def acquire(
     over the framed link protocol); the last two need ``serial_options.port``.
     ``command_delay_ticks`` = 1 on the sim backend reproduces the link's one-tick command
     delay in-process (the hardware backends set it themselves).
+
+    ``live``: publish the run on a live feed (``elps.live``, ``live.json`` in the run dir) and
+    apply the operator's commands (mark, hold, resume, next, abort; docs/live_feed.md); not
+    on the uno32 backend, whose board runs a tick count fixed before the start.
+    ``on_run_dir(run_dir)`` is called once the run directory (and ``live.json``) exist,
+    before the first tick (a monitor is started there).
     """
     protocol_path = resolve_protocol_path(protocol_path)
     protocol = load_protocol(protocol_path)
@@ -300,15 +346,26 @@ def acquire(
         )
     if backend_name == "uno32" and opts.uno32_mode not in ("c", "i", "d"):
         raise InputError(f"--uno32-mode {opts.uno32_mode}: expected c, i or d")
-    kind = resolve_kind(protocol.controller, backend_name == "uno32" and opts.uno32_mode == "c")
+    if live and backend_name == "uno32":
+        raise InputError(
+            "--monitor: the uno32 backend cannot be steered live (the board runs a tick count "
+            "fixed before the start, so hold and next cannot apply); use --backend link or sim"
+        )
+    controller_design = resolve_design(protocol, backend_name)
+    gains_file = gains_path(protocol)
+    # a gains file's kind and disturbance model rule over the protocol's (or are refused)
+    loaded = controller_design if gains_file is not None else None
+    gains_source = f"controller.gains {gains_file}"
+    board_mpc = backend_name == "uno32" and opts.uno32_mode == "c"
+    kind = resolve_kind(protocol.controller, board_mpc, loaded, gains_source)
+    controller_cfg = run_settings(protocol.controller, loaded, gains_source)
+    check_zeroing_backend(protocol.zeroing, board_mpc)
     if command_delay_ticks not in (None, 0, 1) or (command_delay_ticks and backend_name != "sim"):
         raise InputError(
             f"command_delay_ticks = {command_delay_ticks}: expected 0 or 1, on the sim backend"
         )
     if backend_name != "sim":
         _check_port_opens(port, "--port" if opts.port else f"{protocol.source}: port")
-    controller_design = resolve_design(protocol, backend_name)
-    gains_file = gains_path(protocol)
     model, gains, L = controller_design.model, controller_design.gains, controller_design.L
     refs = reference_arrays(protocol)
     run_dir = Path(out) if out is not None else default_run_dir(protocol)
@@ -339,14 +396,16 @@ def acquire(
             start_timeout_s=opts.start_timeout_s,
         )
         if opts.uno32_mode != "c":
-            rig = Uno32Backend(board, len(refs.t_s), protocol.loop_rate_hz, opts.uno32_mode)
+            # the board also counts the zeroing's ticks before the first control tick
+            n_board = len(refs.t_s) + zeroing_ticks(protocol.zeroing, protocol.loop_rate_hz)
+            rig = Uno32Backend(board, n_board, protocol.loop_rate_hz, opts.uno32_mode)
     if backend_name != "sim":
         vessel_properties = None
     delay = rig.command_delay_ticks if rig is not None else 0
     if backend_name == "sim" and command_delay_ticks:
         delay = 1
     controller = build_controller(
-        kind, controller_design, protocol.controller, delay, protocol.rig, backend_name != "sim"
+        kind, controller_design, controller_cfg, delay, protocol.rig, backend_name != "sim"
     )
     cam = protocol.camera
     source = _live_camera(protocol, backend_name)
@@ -360,6 +419,7 @@ def acquire(
         "uno32_mode": opts.uno32_mode if backend_name == "uno32" else None,
         "command_delay_ticks": delay,
         "seed": protocol.seed,
+        "live": live,
         "loop_rate_hz": protocol.loop_rate_hz,
         "n_ticks": len(refs.t_s),
         "duration_s": protocol.duration_s,
@@ -381,6 +441,7 @@ def acquire(
             "file": str(gains_file.resolve()) if gains_file is not None else None,
         },
         "vessel_properties": vessel_properties,
+        **zeroing_metadata(protocol.zeroing),
         "camera": (
             {**cam.model_dump(), "readout_latency_s": FRAME_READOUT_S}
             if source is None
@@ -398,6 +459,7 @@ def acquire(
         truth_transform=rig.truth_from_raw if rig is not None else None,
     )
     _copy_tables(protocol, run_dir)
+    publisher = _open_live(run_dir, writer, live, on_run_dir)
     geometry = _camera_geometry(source) if source is not None else cam.model_dump()
     video = (
         VideoWriter(
@@ -428,6 +490,7 @@ def acquire(
             capture=capture,
         )
         return Acquisition(run_dir, outcome)
+    rig = with_zeroing(rig, protocol.zeroing, protocol.loop_rate_hz, writer)
     outcome = run_protocol(
         refs,
         rig,
@@ -442,5 +505,6 @@ def acquire(
         progress=progress,
         command_delay_ticks=delay,
         capture=capture,
+        live=publisher,
     )
     return Acquisition(run_dir, outcome)

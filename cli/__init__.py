@@ -24,16 +24,18 @@ from collections.abc import Sequence
 
 from elps.cli.acquire import acquire_main
 from elps.cli.arguments import EXIT_BAD_INPUT
+from elps.cli.calibrate_scale import calibrate_scale_main
 from elps.cli.design import design_main
 from elps.cli.emulate import emulate_main
 from elps.cli.identify import identify_main
 from elps.cli.importer import import_main
+from elps.cli.monitor import monitor_main
 from elps.cli.process import process_main
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m elps.cli COMMAND ...``: the console scripts without their ``elps-`` prefix
-    (``acquire``, ``process``, ``emulate``, ``design``, ``identify``, ``import``)."""
+    (``acquire``, ``process``, ``emulate``, ``design``, ``identify``, ``import``, ``monitor``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = {
         "acquire": acquire_main,
@@ -42,6 +44,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "design": design_main,
         "identify": identify_main,
         "import": import_main,
+        "calibrate-scale": calibrate_scale_main,
+        "monitor": monitor_main,
     }
     if not argv or argv[0] not in commands:
         print(f"usage: python -m elps.cli {{{','.join(commands)}}} ...", file=sys.stderr)
@@ -51,10 +55,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 __all__ = [
     "acquire_main",
+    "calibrate_scale_main",
     "design_main",
     "emulate_main",
     "identify_main",
     "import_main",
     "main",
+    "monitor_main",
     "process_main",
 ]

@@ -22,12 +22,13 @@ from elps.cli.arguments import (
     positive_float,
     sigterm_as_interrupt,
 )
+from elps.cli.monitor import bind_address, refuse_without_extra
 
 
 @command("elps-acquire")
 def acquire_main(argv: Sequence[str] | None = None) -> int:
     """``elps-acquire PROTOCOL.yaml [--backend sim] [--out DIR] [--seed N] [--realtime]
-    [--rt-priority N]``."""
+    [--rt-priority N] [--monitor [HOST:]PORT]``."""
     parser = CommandParser(
         prog="elps-acquire",
         description="Run a protocol on the rig (or the simulated rig) and write a run directory.",
@@ -92,8 +93,19 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
         "Needs root, CAP_SYS_NICE or an rtprio limit; without them a warning is logged and the "
         "run goes on in the normal scheduling class (default: normal class)",
     )
+    parser.add_argument(
+        "--monitor",
+        type=bind_address,
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the live console (docs/monitor.md) at HOST:PORT (host 127.0.0.1 unless "
+        "given; port 0: a free one); its URL is printed on stderr at start. Any address but "
+        "loopback needs the token in that URL. Needs the monitor extra",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.monitor is not None:
+        refuse_without_extra(parser, "argument --monitor")
     configure_logging(args.debug)
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     # a shell starts a background job with SIGINT ignored: kill -INT must still stop the run
@@ -102,7 +114,7 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
     if board_log.getEffectiveLevel() > logging.INFO:  # the board's status lines are shown
         board_log.setLevel(logging.INFO)
     from elps.acquisition.protocol import load_protocol, protocol_path
-    from elps.acquisition.session import SerialOptions, acquire
+    from elps.acquisition.session import SerialOptions, acquire, default_run_dir
 
     if args.rt_priority is not None:
         backend = args.backend or load_protocol(protocol_path(args.protocol)).backend
@@ -112,21 +124,33 @@ def acquire_main(argv: Sequence[str] | None = None) -> int:
                 "argument --rt-priority: expected the link backend (only it runs its "
                 f"control loop under SCHED_FIFO), but {given} is {backend}"
             )
-    result = acquire(
-        args.protocol,
-        args.out,
-        seed=args.seed,
-        backend=args.backend,
-        realtime=args.realtime,
-        progress=not args.quiet,
-        serial_options=SerialOptions(
-            port=args.port,
-            uno32_mode=args.uno32_mode,
-            reset_wait_s=args.reset_wait_s,
-            timeout_s=args.timeout_s,
-            realtime_priority=args.rt_priority,
-        ),
-    )
+    out, monitor = args.out, None
+    if args.monitor is not None:  # it listens (or refuses) before anything runs or is written
+        from elps.monitor import launch
+
+        out = out or default_run_dir(load_protocol(protocol_path(args.protocol)))
+        monitor = launch.start(out, *args.monitor)
+        print(f"elps-acquire: live console at {monitor.url}", file=sys.stderr, flush=True)
+    try:
+        result = acquire(
+            args.protocol,
+            out,
+            seed=args.seed,
+            backend=args.backend,
+            realtime=args.realtime,
+            progress=not args.quiet,
+            serial_options=SerialOptions(
+                port=args.port,
+                uno32_mode=args.uno32_mode,
+                reset_wait_s=args.reset_wait_s,
+                timeout_s=args.timeout_s,
+                realtime_priority=args.rt_priority,
+            ),
+            live=monitor is not None,
+        )
+    finally:
+        if monitor is not None:
+            monitor.stop()
     outcome = result.outcome
     if outcome.status != "completed":
         print(f"elps-acquire: run {outcome.status}: {outcome.reason}", file=sys.stderr)

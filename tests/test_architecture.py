@@ -19,6 +19,7 @@ STAGES = {
     "processing": "elps.processing",
     "metrics": "elps.metrics",
     "reports": "elps.reports",
+    "monitor": "elps.monitor",
 }
 CORE = "core"
 CLI = "cli"

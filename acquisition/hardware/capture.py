@@ -27,9 +27,14 @@ the host. Three kinds (``open_frame_source`` picks one from ``camera.source``):
 ``camera/frames`` row per stored frame (``FRAME_COLUMNS``: frame_index, t_camera_s, t_host_s,
 video_index); a frame the encoder refuses (queue full) is not logged, so it too is a gap.
 ``CaptureThread`` reads a live source in a daemon thread and records what it reads. The
-control loop never waits for it or calls into it between ``start`` and ``stop``; they share
-only the interpreter lock, which OpenCV releases while it grabs, decodes, converts and
-encodes (``benchmarks/bench_link.py`` measures the loop's timing with a camera beside it).
+control loop never waits for it; between ``start`` and ``stop`` it only takes the capture's
+new events (``take_events``, a list swap under a lock); they share the interpreter lock,
+which OpenCV releases while it grabs, decodes, converts and encodes
+(``benchmarks/bench_link.py`` measures the loop's timing with a camera beside it). A second
+daemon thread watches the frames' arrival: no frame for ``STALL_S`` is a stall (an event and
+a warning within ``STALL_S`` + ``STALL_S`` / 4), the next frame ends it (an event with the
+gap), and an ended or failed stream is the camera lost for good, so the run goes on without
+it. ``elps.processing.gaps`` finds the same gaps afterwards in ``camera/frames``.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from pathlib import Path
 from typing import Protocol
 
 import cv2
+import numpy as np
 
 from elps.acquisition.backend import Backend, CameraFrame
 from elps.acquisition.config import CameraConfig
@@ -63,6 +69,10 @@ FRAME_COLUMNS = (
 
 STOP_TIMEOUT_S = 2.0
 """How long ``CaptureThread.stop`` waits for a read in progress to return."""
+
+STALL_S = 1.0
+"""Time without a frame (s) after which ``CaptureThread`` reports the camera stalled: 30
+periods at 30 fps, far beyond a dropped frame or two."""
 
 
 class FrameSource(Protocol):
@@ -258,6 +268,52 @@ class SimulatedSource:
         """Nothing to release."""
 
 
+class FaultyCamera:
+    """A ``FrameSource`` that breaks on purpose (tests and ``benchmarks/bench_faults.py``, as
+    the emulators' ``--fault``): ``source``'s frames until ``at_s`` after the first read,
+    then ``fault`` (one of ``FAULTS``): ``stall`` holds the next read for ``stall_s`` (a
+    camera that stalls and comes back; a free-running source skips the frames of that time),
+    ``hang`` never gives another frame (a hung driver; ``close`` releases the read), ``end``
+    ends the stream (a camera switched off), ``fail`` raises OSError (a camera unplugged).
+    ``fired_s``: ``time.monotonic()`` when the fault struck (None before)."""
+
+    FAULTS = ("stall", "hang", "end", "fail")
+
+    def __init__(self, source: FrameSource, fault: str, at_s: float, stall_s: float = 2.0):
+        if fault not in self.FAULTS:
+            raise ValueError(f"fault: expected one of {', '.join(self.FAULTS)}, got {fault!r}")
+        self.source = source
+        self.fault = fault
+        self.at_s = at_s
+        self.stall_s = stall_s
+        self.fps, self.width_px, self.height_px = source.fps, source.width_px, source.height_px
+        self.fired_s: float | None = None
+        self._first_s: float | None = None
+        self._released = threading.Event()
+
+    def read(self) -> tuple[CameraFrame, float] | None:
+        """The source's next frame, or the fault once it is due."""
+        now = time.monotonic()
+        self._first_s = now if self._first_s is None else self._first_s
+        if self.fired_s is None and now - self._first_s >= self.at_s:
+            self.fired_s = now
+            if self.fault == "stall":
+                self._released.wait(self.stall_s)
+            elif self.fault == "hang":
+                self._released.wait()
+                return None
+            elif self.fault == "end":
+                return None
+            else:
+                raise OSError("camera unplugged (injected fault)")
+        return self.source.read()
+
+    def close(self) -> None:
+        """Release a held read and close the source."""
+        self._released.set()
+        self.source.close()
+
+
 def open_frame_source(camera: CameraConfig, base_dir: str | Path | None = None) -> FrameSource:
     """The live source ``camera.source`` names: a device index (an integer, or digits), a
     device path (``/dev/...``), a URL (``scheme://...``) or a video file (relative to
@@ -286,13 +342,17 @@ class FrameRecorder:
 
     ``wait``: wait for room in the encoder's queue (an unpaced simulation) instead of
     refusing the frame. Frames are recorded in counter order; ``record`` after ``close`` is
-    ignored (a capture thread whose read outlived the run).
+    ignored (a capture thread whose read outlived the run). ``on_frame``, when set, gets
+    (host time s, frame counter, image) of every frame recorded, stored or refused (the
+    live feed, ``elps.live.LivePublisher.frame``); it is called in the recording thread and
+    must not block.
     """
 
     def __init__(self, video: VideoWriter, table: TableWriter, *, wait: bool = False) -> None:
         self.video = video
         self.table = table
         self.wait = wait
+        self.on_frame: Callable[[float, int, np.ndarray], None] | None = None
         self.stored = 0
         self._next_index = 0
         self._closed = False
@@ -314,7 +374,9 @@ class FrameRecorder:
             if video_index is not None:
                 self.table.append((frame.frame_index, frame.camera_time_s, t_host_s, video_index))
                 self.stored += 1
-            return video_index
+        if self.on_frame is not None:
+            self.on_frame(t_host_s, frame.frame_index, frame.image)
+        return video_index
 
     def close(self) -> None:
         """Refuse further frames and close the video (re-raises an encoder failure)."""
@@ -328,25 +390,50 @@ class CaptureThread:
 
     ``clock`` is the run's host clock (s since the backend opened, the clock of the control
     stream's ``t_host_s``); the source's ``time.monotonic()`` arrival times are put on it.
-    ``events`` collects (host time s, message, fields) of what happened to the capture (end
-    of stream, failure), for the run's event log once the capture has stopped.
+    ``events`` collects (host time s, message, fields) of what happened to the capture: a
+    stall (no frame for ``stall_s``, default ``STALL_S``) and its end, the end of the
+    stream, a failure; each is also logged as a warning when it happens. ``take_events``
+    hands out those not yet taken, for the run's event log while the run goes on.
     """
 
     def __init__(
-        self, source: FrameSource, recorder: FrameRecorder, clock: Callable[[], float]
+        self,
+        source: FrameSource,
+        recorder: FrameRecorder,
+        clock: Callable[[], float],
+        *,
+        stall_s: float | None = None,
     ) -> None:
         self.source = source
         self.recorder = recorder
         self.clock = clock
+        self.stall_s = STALL_S if stall_s is None else stall_s
         self.events: list[tuple[float, str, dict]] = []
+        self._taken = 0
         self._offset_s = 0.0
+        self._last_frame_s = 0.0  # run clock of the last frame (of the start, before any)
+        self._stalled = False
+        self._lost = False
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="elps-camera", daemon=True)
+        self._watchdog = threading.Thread(
+            target=self._watch, name="elps-camera-watchdog", daemon=True
+        )
 
     def start(self) -> None:
         """Start reading (call once the backend's clock runs, i.e. after it opened)."""
         self._offset_s = self.clock() - time.monotonic()
+        self._last_frame_s = self.clock()
         self._thread.start()
+        self._watchdog.start()
+
+    def take_events(self) -> list[tuple[float, str, dict]]:
+        """The events noted since the last call, oldest first."""
+        with self._lock:
+            new = self.events[self._taken :]
+            self._taken = len(self.events)
+        return new
 
     def _run(self) -> None:
         normal_scheduling()  # not at the control loop's real-time priority, if it has one
@@ -354,20 +441,51 @@ class CaptureThread:
             while not self._stop.is_set():
                 item = self.source.read()
                 if item is None:
-                    self._note("camera stream ended")
+                    self._lose("camera stream ended")
                     return
                 frame, t_arrival_s = item
-                self.recorder.record(frame, t_arrival_s + self._offset_s)
+                t_host_s = t_arrival_s + self._offset_s
+                self.recorder.record(frame, t_host_s)
+                with self._lock:
+                    gap_s, self._last_frame_s = t_host_s - self._last_frame_s, t_host_s
+                    if self._stalled:
+                        self._stalled = False
+                        self._note(f"camera frames resumed after a {gap_s:.2f} s gap", gap_s=gap_s)
         except Exception as exc:  # reported through events; the control loop goes on
-            log.exception("camera capture failed")
-            self._note(f"camera capture failed: {type(exc).__name__}: {exc}")
+            log.debug("camera capture failed", exc_info=True)  # the warning says it in a line
+            self._lose(f"camera capture failed: {type(exc).__name__}: {exc}")
 
-    def _note(self, message: str) -> None:
+    def _watch(self) -> None:
+        """Every quarter of ``stall_s``: a stall starts when no frame came for ``stall_s``."""
+        while not self._stop.wait(self.stall_s / 4):
+            with self._lock:
+                if self._lost:
+                    return
+                since_s = self.clock() - self._last_frame_s
+                if not self._stalled and since_s >= self.stall_s:
+                    self._stalled = True
+                    self._note(
+                        f"camera stalled: no frame for {since_s:.2f} s",
+                        last_frame_s=self._last_frame_s,
+                    )
+
+    def _lose(self, message: str) -> None:
+        with self._lock:
+            self._lost = True
+            self._note(message, last_frame_s=self._last_frame_s)
+
+    def _note(self, message: str, **fields: float) -> None:
+        """Log and keep an event (the caller holds ``_lock``)."""
+        log.warning("%s", message)
         self.events.append(
             (
                 self.clock(),
                 message,
-                {"frames": self.recorder.stored, "dropped_frames": self.recorder.dropped_frames},
+                {
+                    "frames": self.recorder.stored,
+                    "dropped_frames": self.recorder.dropped_frames,
+                    **fields,
+                },
             )
         )
 
@@ -377,12 +495,15 @@ class CaptureThread:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(STOP_TIMEOUT_S)
+        if self._watchdog.is_alive():
+            self._watchdog.join(STOP_TIMEOUT_S)
         stuck = self._thread.is_alive()
         try:
             self.recorder.close()
         except Exception as exc:
             log.error("video writer failed: %s", exc)
-            self._note(f"video writer failed: {exc}")
+            with self._lock:
+                self._note(f"video writer failed: {exc}")
         if stuck:
             log.warning(
                 "camera read did not return within %.1f s; left to the daemon thread",

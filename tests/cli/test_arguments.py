@@ -209,5 +209,5 @@ def test_an_internal_error_inside_a_command_is_one_line(monkeypatch, capsys):
 def test_python_m_elps_cli_names_its_commands(capsys):
     ran = run_main(main, ["aquire"], capsys)
     assert ran.code == 2
-    commands = "acquire,process,emulate,design,identify,import"
+    commands = "acquire,process,emulate,design,identify,import,calibrate-scale,monitor"
     assert ran.err == f"usage: python -m elps.cli {{{commands}}} ...\n"
