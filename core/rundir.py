@@ -242,7 +242,8 @@ def read_metadata(run_dir: str | Path) -> dict[str, Any]:
     """Read ``metadata.json`` of a run directory."""
     path = Path(run_dir) / "metadata.json"
     if not path.exists():
-        raise InputError(f"{run_dir}: not a run directory (no metadata.json)")
+        why = "no metadata.json" if Path(run_dir).is_dir() else "no such directory"
+        raise InputError(f"{run_dir}: not a run directory ({why})")
     metadata = read_json(path, "run metadata")
     if not isinstance(metadata, dict):
         raise InputError(f"{path}: expected the run's metadata, a JSON object")

@@ -516,7 +516,7 @@ def _vessel_length(
     if isinstance(vessel, dict) and "length_mm" in vessel:
         return hydraulics, "the protocol (vessel.length_mm)"
     if run.metadata.get("backend") == "sim":
-        return hydraulics, "the simulated vessel's (the default)"
+        return hydraulics, "the simulated vessel (the simulator's default length)"
     notes.append(
         f"vessel length not measured: the default {hydraulics.vessel_length_mm:g} mm "
         "(stroke volume and the vessel's share of the drop scale with it); give it with "

@@ -108,10 +108,11 @@ def unit_symbol(unit: str) -> str:
 
 def symbols(text: str) -> str:
     """``text`` with every stored unit name that stands as a word (``5 um``, ``um/px``,
-    ``cmH2O``) written with its symbol."""
+    ``cmH2O``) written with its symbol; not inside an option's name (``--passive-diameter-um``),
+    which the reader copies."""
     for name in ("um/px", "um/min", "um/cmH2O", "uL/min", "uL/s", "dyn/cm2", "cmH2O"):
         text = text.replace(name, UNIT_SYMBOLS[name])
-    return re.sub(r"(?<![\w/])(um|uL)(?![\w/])", lambda m: UNIT_SYMBOLS[m.group(1)], text)
+    return re.sub(r"(?<![\w/-])(um|uL)(?![\w/])", lambda m: UNIT_SYMBOLS[m.group(1)], text)
 
 
 def with_unit(label: str, unit: str) -> str:

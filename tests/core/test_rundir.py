@@ -130,3 +130,10 @@ def test_sigterm_aborts_with_a_reason_and_a_safe_state(
     kinds = [e["kind"] for e in read_events(run_dir / "events.jsonl")]
     assert kinds[-2:] == ["fault", "safe_state"]
     assert Path(proc.stdout.read().decode().strip()) == run_dir
+
+
+def test_read_metadata_says_whether_the_folder_or_its_metadata_is_missing(tmp_path):
+    with pytest.raises(InputError, match=r"nowhere: not a run directory \(no such directory\)"):
+        read_metadata(tmp_path / "nowhere")
+    with pytest.raises(InputError, match=r"not a run directory \(no metadata.json\)"):
+        read_metadata(tmp_path)

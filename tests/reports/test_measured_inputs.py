@@ -29,7 +29,9 @@ def _summary(run, passive_stage=None, passive_diameter_um=None, **options):
 
 def test_the_report_says_where_the_vessel_length_came_from(run, tmp_path):
     processed, report = _summary(run)
-    assert report.summary["vessel length"] == "5 mm, from the simulated vessel's (the default)"
+    assert report.summary["vessel length"] == (
+        "5 mm, from the simulated vessel (the simulator's default length)"
+    )
     processed, report = _summary(run, vessel_length_mm=10.0)
     assert processed.attrs["hydraulics"]["vessel_length_mm"] == 10.0
     assert report.summary["vessel length"].startswith("10 mm, from the processing's input")
