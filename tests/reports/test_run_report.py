@@ -49,8 +49,9 @@ def pages(written):
     return run_pages(written)
 
 
-ASCII_UNITS = re.compile(r"(?<![\w/.])(um|uL/min|uL|cmH2O|dyn/cm2)(?!\w)")
-"""Unit names as stored (ASCII) standing as words: a report writes their symbols."""
+ASCII_UNITS = re.compile(r"(?<![\w/.-])(um|uL/min|uL|cmH2O|dyn/cm2)(?!\w)")
+"""Unit names as stored (ASCII) standing as words: a report writes their symbols (not in an
+option's name, ``--passive-diameter-um``, which the reader copies)."""
 
 
 def _visible_text(html: str) -> str:
