@@ -233,6 +233,11 @@ function eventText(e) {
 
 const MAX_ROWS = 300;
 const pending = new Map(); // action id -> what it was, until the loop acknowledges it
+const acked = new Map(); // action id -> the loop's acknowledgement that came before the POST's reply
+
+function showAck(op, e) {
+  $("action-result").textContent = `${op} ${e.refused ? "refused: " + e.refused : "recorded"} at t = ${fmt(e.t_host_s, 2)} s`;
+}
 
 function addEvents(events) {
   const body = $("events").tBodies[0];
@@ -247,8 +252,12 @@ function addEvents(events) {
     if (window.elps.mode === "review") row.addEventListener("click", () => seek(e.t_host_s));
     body.insertBefore(row, body.firstChild);
     if (e.kind === "operator" && pending.has(e.id)) {
-      $("action-result").textContent = `${pending.get(e.id)} ${e.refused ? "refused: " + e.refused : "recorded"} at t = ${fmt(e.t_host_s, 2)} s`;
+      showAck(pending.get(e.id), e);
       pending.delete(e.id);
+    } else if (e.kind === "operator" && e.id) {
+      // the loop can answer (over the websocket) before the POST's reply reaches the page
+      acked.set(e.id, e);
+      while (acked.size > 32) acked.delete(acked.keys().next().value);
     }
   }
   while (body.rows.length > MAX_ROWS) body.deleteRow(body.rows.length - 1);
@@ -371,9 +380,14 @@ async function act(op, note = "") {
     });
     const body = await response.json();
     if (response.ok) {
-      pending.set(body.id, op);
-      result.textContent = `${op} sent`;
       result.className = "";
+      if (acked.has(body.id)) {
+        showAck(op, acked.get(body.id));
+        acked.delete(body.id);
+      } else {
+        pending.set(body.id, op);
+        result.textContent = `${op} sent`;
+      }
       return true;
     }
     result.textContent = `${op} refused: ${body.error}`;
