@@ -122,6 +122,25 @@ def run_live(write_protocol, tmp_path, protocol: dict, script, first=(), **optio
     return run, operators[0]
 
 
+def run_live_on_link(write_protocol, tmp_path, protocol: dict, script, first=()):
+    """``run_live`` on the link backend, through an emulator of the link firmware."""
+    emulator = LinkEmulator(load_protocol(write_protocol(protocol)))
+    thread = emulator.start()
+    try:
+        return run_live(
+            write_protocol,
+            tmp_path,
+            protocol,
+            script,
+            first=first,
+            backend="link",
+            serial_options=SerialOptions(port=emulator.port),
+        )
+    finally:
+        emulator.stop()
+        thread.join(2)
+
+
 def by_kind(run_dir: Path, kind: str) -> list[dict]:
     return [e for e in read_events(run_dir / "events.jsonl") if e["kind"] == kind]
 
@@ -383,21 +402,7 @@ def test_a_live_camera_on_the_link_backend_is_on_the_feed_downscaled(write_proto
         op.send("resume")
         op.wait_for(is_status)
 
-    emulator = LinkEmulator(load_protocol(write_protocol(protocol)))
-    thread = emulator.start()
-    try:
-        run, op = run_live(
-            write_protocol,
-            tmp_path,
-            protocol,
-            watch,
-            first=("hold",),
-            backend="link",
-            serial_options=SerialOptions(port=emulator.port),
-        )
-    finally:
-        emulator.stop()
-        thread.join(2)
+    run, op = run_live_on_link(write_protocol, tmp_path, protocol, watch, first=("hold",))
     assert run.outcome.status == "completed" and run.outcome.frames > 0
     frame = next(m for m in op.messages if m["type"] == "frame")
     height, width = frame["image"].shape
@@ -461,21 +466,9 @@ def test_hold_and_mark_on_the_link_backend(write_protocol, tmp_path):
         op.wait_for(is_status)
 
     protocol = small_protocol({"name": "flow", "duration_s": 1, "dP": 0.5, "Pavg": 3})
-    emulator = LinkEmulator(load_protocol(write_protocol(protocol)))
-    thread = emulator.start()
-    try:
-        run, op = run_live(
-            write_protocol,
-            tmp_path,
-            protocol,
-            hold_then_resume,
-            first=("hold",),
-            backend="link",
-            serial_options=SerialOptions(port=emulator.port),
-        )
-    finally:
-        emulator.stop()
-        thread.join(2)
+    run, op = run_live_on_link(
+        write_protocol, tmp_path, protocol, hold_then_resume, first=("hold",)
+    )
     assert run.outcome.status == "completed"
     ops = {e["action"]: e["tick"] for e in by_kind(run.run_dir, "operator")}
     assert ops["hold"] == 0 and ops["resume"] >= 100
