@@ -37,13 +37,14 @@ def bind_address(text: str) -> tuple[str, int]:
     return host, port
 
 
-def refuse_without_extra(parser: argparse.ArgumentParser, option: str) -> None:
-    """One line naming the ``monitor`` extra (exit 2) when the server's modules are missing."""
+def refuse_without_extra(parser: argparse.ArgumentParser, option: str | None = None) -> None:
+    """One line naming the ``monitor`` extra (exit 2) when the server's modules are missing;
+    ``option``, when given, is the argument that asked for the server."""
     from elps.monitor import missing_dependencies
 
     missing = missing_dependencies()
     if missing:
-        parser.error(f"{option}: {missing}")
+        parser.error(f"{option}: {missing}" if option else missing)
 
 
 @command("elps-monitor")
@@ -67,7 +68,7 @@ def monitor_main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     configure_logging(args.debug)
-    refuse_without_extra(parser, "elps-monitor")
+    refuse_without_extra(parser)
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     from elps.monitor.launch import needs_token, new_token
     from elps.monitor.server import bind, serve

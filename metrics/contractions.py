@@ -736,7 +736,10 @@ def summarize_stages(
     source = f"given: {passive_diameter_um:.4g} µm at every Pavg" if passive_diameter_um else ""
     if passive_stage is not None:
         if passive_stage not in names:
-            raise InputError(f"passive_stage: {passive_stage!r} is not one of {names}")
+            raise InputError(
+                f"passive_stage (elps-process --passive-stage): {passive_stage!r} is not a "
+                f"stage of this run; expected one of {', '.join(names)}"
+            )
         in_passive = stages == names.index(passive_stage)
         if not in_passive.any():
             raise InputError(f"passive_stage: no samples in stage {passive_stage!r}")

@@ -126,3 +126,13 @@ def _alive(pid: int) -> bool:
         return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()
     except FileNotFoundError:
         return False
+
+
+def test_elps_monitor_without_the_extra_says_so_once(tmp_path, capsys, monkeypatch):
+    import elps.monitor
+
+    monkeypatch.setattr(elps.monitor, "missing_dependencies", lambda: "the live console needs x")
+    with pytest.raises(SystemExit) as stop:
+        monitor_main([str(tmp_path)])
+    assert stop.value.code == 2
+    assert _one_line(capsys) == "elps-monitor: the live console needs x"
