@@ -402,6 +402,8 @@ def run_board_mpc(
             writer.control.append(
                 (t_host, k * tick_s, k, stage, *v[0:4], math.nan, math.nan, *v[4:10], valve, flags)
             )
+            for t_event, message, fields in capture.take_events() if capture else ():
+                events.write(t_event, k, "camera", message, **fields)  # live, not at the end
             k += 1
             bar.update(1)
     except Interlock as exc:
@@ -434,7 +436,7 @@ def run_board_mpc(
         frames = dropped = 0
         if capture is not None:
             capture.stop()
-            for t_event, message, fields in capture.events:
+            for t_event, message, fields in capture.take_events():
                 events.write(t_event, k, "camera", message, **fields)
             frames, dropped = capture.recorder.stored, capture.recorder.dropped_frames
         events.write(board.host_time_s(), k, "safe_state", safe)

@@ -407,9 +407,10 @@ def test_faulty_camera_passes_frames_until_its_fault(clip):
         FaultyCamera(VideoFileSource(path), "melt", at_s=0)
 
 
+@pytest.mark.parametrize("backend", ["link", "uno32"])
 @pytest.mark.parametrize(("fault", "first"), [("hang", "camera stalled"), ("end", "camera stream")])
 def test_camera_events_reach_the_event_log_while_the_run_goes_on(
-    write_protocol, tmp_path, clip, monkeypatch, fault, first
+    write_protocol, tmp_path, clip, monkeypatch, fault, first, backend
 ):
     """A camera that hangs or ends at once: the run completes with every tick, and the
     capture's event is in events.jsonl at a tick before the last (written live, not at the
@@ -433,7 +434,7 @@ def test_camera_events_reach_the_event_log_while_the_run_goes_on(
             "stages": [{"name": "flow", "duration_s": 20, "dP": 1.0, "Pavg": 3}],
         }
     )
-    run = _serial_run("link", protocol, tmp_path / "run")
+    run = _serial_run(backend, protocol, tmp_path / "run")
     cameras[0].close()
     assert run.outcome.status == "completed" and run.outcome.ticks == 20 * 160
     events = [json.loads(x) for x in (run.run_dir / "events.jsonl").read_text().splitlines()]
