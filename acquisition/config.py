@@ -223,6 +223,12 @@ class ControllerConfig(_Section):
         description="constrained: longest QP solve before the run stops in its safe state; "
         "'auto': half the loop period on hardware, none on the sim backend",
     )
+    valve_compensation: Literal["auto", "none", "feedforward"] = Field(
+        "auto",
+        description="valve switches: 'feedforward' toggles on a tick scheduled ahead and adds "
+        "the switch feedforward around it (control.valve_switch); 'auto': feedforward for "
+        "offset_free and constrained on the sim and link backends, none otherwise",
+    )
 
 
 class SafetyConfig(_Section):

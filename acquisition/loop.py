@@ -237,6 +237,7 @@ def run_protocol(
     safety: SafetyConfig,
     moving_average_samples: int = 7,
     valve_toggle_mm: float = 15.0,
+    valve: ValveLogic | None = None,
     video: VideoWriter | None = None,
     realtime: bool = False,
     progress: bool = True,
@@ -255,6 +256,9 @@ def run_protocol(
     safety : interlock limits.
     moving_average_samples : length of the p1/p2 moving average (1 disables it).
     valve_toggle_mm : the valve rule's threshold.
+    valve : the valve rule to run instead of ``ValveLogic(valve_toggle_mm)`` (a
+        ``ScheduledValve`` shared with a switch feedforward); its ``toggle_fields`` go into
+        the "valve" events.
     video : where the simulated camera's frames go (None: no video).
     realtime : pace ticks to the wall clock instead of running as fast as possible.
     progress : show a progress bar (stage, simulated time, real-time factor).
@@ -284,7 +288,7 @@ def run_protocol(
     )
     first_ref = 1 + command_delay_ticks
     ma = MovingAverage(moving_average_samples, 2)
-    valve = ValveLogic(valve_toggle_mm)
+    valve = valve if valve is not None else ValveLogic(valve_toggle_mm)
     recorder: FrameRecorder | None = None
     frame_truth: TableWriter | None = None
     if video is not None:
@@ -372,6 +376,7 @@ def run_protocol(
                     valve=int(valve.on),
                     x1_mm=reading.x1_mm,
                     x2_mm=reading.x2_mm,
+                    **valve.toggle_fields(),
                 )
             y_hat = controller.y_hat
             if trip is None:

@@ -32,6 +32,7 @@ from elps.acquisition.control.model import (
     reference_model_path,
 )
 from elps.acquisition.control.mpc import MPCGains
+from elps.acquisition.control.valve_switch import compensate_switches
 from elps.acquisition.hardware.capture import (
     FRAME_COLUMNS,
     CaptureThread,
@@ -407,6 +408,9 @@ def acquire(
     controller = build_controller(
         kind, controller_design, controller_cfg, delay, protocol.rig, backend_name != "sim"
     )
+    controller, valve = compensate_switches(
+        controller, kind, controller_cfg, protocol.rig, backend_name, model.Ts
+    )
     cam = protocol.camera
     source = _live_camera(protocol, backend_name)
     record_video = cam.enabled and (backend_name == "sim" or source is not None)
@@ -500,6 +504,7 @@ def acquire(
         moving_average_samples=protocol.controller.moving_average_samples,
         # the firmware's open-loop modes cannot switch the valve
         valve_toggle_mm=math.inf if backend_name == "uno32" else protocol.rig.valve_toggle_mm,
+        valve=valve,
         video=video,
         realtime=realtime,
         progress=progress,

@@ -6,14 +6,17 @@ before the toggle (so that a law that pressurises ahead of the closure pays for 
 after: the peak |e - e0| (e0 the median error over the 0.5 s before that window) and the
 recovery time, from the toggle until |e - e0| stays within 0.1 cmH2O and within 0.05 cmH2O.
 Reported: the largest peak, the mean peak and the largest recovery times over the run's
-toggles, and the RMS error outside the transients (bench_tracking's 0.5 s after a toggle).
+toggles, how far the triggering stage was past the rule's threshold at each toggle (mm; the
+"valve" events' ``past_threshold_mm`` where the toggle was scheduled, else the smallest
+excess of a stage beyond it: the rule's own), and the RMS error outside the transients
+(bench_tracking's 0.5 s after a toggle).
 
-With ``--feedforward``, each law runs wrapped in the valve-switch feedforward
-(``elps.acquisition.control.valve_switch``: designed on the rig's switching physics, added to
-the law's commands around each predicted toggle; not wired into runs yet).
+``--compensation`` runs each law with ``controller.valve_compensation`` set to each value
+given (``none``: the plain rule; ``feedforward``: the scheduled toggle with the switch
+feedforward of ``elps.acquisition.control.valve_switch``).
 
     python benchmarks/bench_valve.py [--protocols fig4_triad ...] [--kinds offset_free ...]
-        [--feedforward] [--seed N]
+        [--compensation none feedforward] [--seed N]
 """
 
 from __future__ import annotations
@@ -31,35 +34,36 @@ from bench_tracking import tracking_errors  # noqa: E402
 
 import elps  # noqa: E402
 from elps.acquisition import session  # noqa: E402
-from elps.acquisition.control.valve_switch import (  # noqa: E402
-    SwitchCompensated,
-    design_switch_feedforward,
-)
+from elps.acquisition.control.valve_switch import COMPENSATIONS  # noqa: E402
+from elps.rundir import read_events  # noqa: E402
+from elps.runs import run_metadata  # noqa: E402
 
 BEFORE_S = 0.1
 AFTER_S = 0.5
 
 
-def run(name: str, kind: str, feedforward: bool = False, seed: int | None = None) -> Path:
-    """Acquire the shipped protocol ``name`` with ``kind`` on the simulated rig, no camera;
-    with ``feedforward``, the law wrapped in ``SwitchCompensated``; ``seed`` as --seed."""
-    protocol = protocol_variant(
-        name, camera={"enabled": False}, controller={"model": "reference", "kind": kind}
-    )
-    out = Path(tempfile.mkdtemp(prefix="elps-valve-")) / "run"
-    original = session.build_controller
+def run(name: str, kind: str, compensation: str, folder: Path, seed: int | None = None) -> Path:
+    """Acquire the shipped protocol ``name`` with ``kind`` and ``compensation`` (as
+    controller.valve_compensation) on the simulated rig, no camera, in ``folder``; ``seed``
+    as --seed."""
+    controller = {"model": "reference", "kind": kind, "valve_compensation": compensation}
+    protocol = protocol_variant(name, folder, camera={"enabled": False}, controller=controller)
+    session.acquire(protocol, folder / "run", progress=False, seed=seed)
+    return folder / "run"
 
-    def compensated(kind, design, cfg, delay=0, rig=None, hardware=False):
-        law = original(kind, design, cfg, delay, rig, hardware)
-        ff = design_switch_feedforward(rig, design.model.Ts)
-        return SwitchCompensated(law, ff, rig.valve_toggle_mm, rig.servo_gain_mm_s_per_V)
 
-    if feedforward:
-        session.build_controller = compensated
-    try:
-        session.acquire(protocol, out, progress=False, seed=seed)
-    finally:
-        session.build_controller = original
+def past_threshold_mm(run_dir: Path, ds) -> list[float]:
+    """Per toggle, how far the triggering stage was beyond the rule's threshold (mm)."""
+    toggle_mm = run_metadata(ds)["protocol"]["rig"]["valve_toggle_mm"]
+    out = []
+    for event in read_events(run_dir / "events.jsonl"):
+        if event["kind"] != "valve":
+            continue
+        if "past_threshold_mm" in event:
+            out.append(event["past_threshold_mm"])
+        else:  # the rule's own toggle: the stage just beyond the threshold
+            excess = [abs(event[f"x{i}_mm"]) - toggle_mm for i in (1, 2)]
+            out.append(min(e for e in excess if e > 0))
     return out
 
 
@@ -92,25 +96,31 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--protocols", nargs="+", default=["fig4_triad"])
     parser.add_argument("--kinds", nargs="+", default=["offset_free"])
-    parser.add_argument("--feedforward", action="store_true")
+    parser.add_argument(
+        "--compensation", nargs="+", default=["none", "feedforward"], choices=COMPENSATIONS
+    )
     parser.add_argument("--seed", type=int, default=None)
     args = parser.parse_args()
     print(
-        "| protocol | law | toggles | dP spike max | mean | back within 0.1 "
-        "| within 0.05 | dP / Pavg RMS w/o transients |"
+        "| protocol | law | compensation | toggles | dP spike max | mean | back within 0.1 "
+        "| within 0.05 | past threshold mm (max) | dP / Pavg RMS w/o transients |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.protocols:
         for kind in args.kinds:
-            ds = elps.open_run(run(name, kind, args.feedforward, args.seed))
-            s, e = spikes(ds), tracking_errors(ds)
-            print(
-                f"| {name} | {kind}{' + feedforward' * args.feedforward} | {s['toggles']} | "
-                f"{s['peak_max']:.3f} | "
-                f"{s['peak_mean']:.3f} | {s['recover_01_s']:.3f} s | {s['recover_005_s']:.3f} s | "
-                f"{e['dP_rms_quiet']:.4f} / {e['Pavg_rms_quiet']:.4f} |",
-                flush=True,
-            )
+            for compensation in args.compensation:
+                with tempfile.TemporaryDirectory(prefix="elps-valve-") as folder:
+                    run_dir = run(name, kind, compensation, Path(folder), args.seed)
+                    with elps.open_run(run_dir) as ds:
+                        s, e = spikes(ds), tracking_errors(ds)
+                        past = past_threshold_mm(run_dir, ds)
+                print(
+                    f"| {name} | {kind} | {compensation} | {s['toggles']} | "
+                    f"{s['peak_max']:.3f} | {s['peak_mean']:.3f} | {s['recover_01_s']:.3f} s | "
+                    f"{s['recover_005_s']:.3f} s | {max(past):.3f} | "
+                    f"{e['dP_rms_quiet']:.4f} / {e['Pavg_rms_quiet']:.4f} |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -135,12 +135,17 @@ def build_controller(
 
 
 def controller_metadata(kind: str, controller: Any) -> dict[str, Any]:
-    """What the run's metadata records of the controller beyond the paper gains."""
+    """What the run's metadata records of the controller beyond the paper gains, with its
+    valve-switch compensation (``control.valve_switch``) under ``valve_switch``."""
+    switch = getattr(controller, "switch_metadata", None)
+    valve_switch = switch() if switch is not None else {"compensation": "none"}
     if kind == "offset_free":
-        return controller.design.to_dict()
-    if kind == "constrained":
-        return {**controller.design.to_dict(), "kind": kind, "limits": asdict(controller.limits)}
-    return {"kind": kind}
+        meta = controller.design.to_dict()
+    elif kind == "constrained":
+        meta = {**controller.design.to_dict(), "kind": kind, "limits": asdict(controller.limits)}
+    else:
+        meta = {"kind": kind}
+    return {**meta, "valve_switch": valve_switch}
 
 
 __all__ = [

@@ -18,21 +18,24 @@ commands of any per-tick law (in the plant's input order; the loop swaps the dri
 telling the law's observer: the observer sees only what remains of the transient, so the law
 does not fight the perturbation.
 
-Not wired into runs: measured by ``benchmarks/bench_valve.py --feedforward``. Open loop on
-the rig model it halves the spike; in closed loop on fig4 it lowers the mean spike by 20-37 %
-but the largest much less, because its pre-toggle row moves the stage that triggers the
-toggle (docs/identification_and_design.md has the figures).
+The rows must act on exactly the ticks around the toggle: predicted from the stages alone, the
+toggle came a tick early or late as often as not (the pre-toggle row moves the triggering
+stage by up to three ticks of its own motion), and a mistimed row costs as much as it saves.
+So the compensated loop runs the valve rule scheduled (``valve.ScheduledValve``): the toggle
+is committed ``n_before`` ticks ahead and comes on that tick. ``controller.valve_compensation``
+selects it (``compensate_switches``; 'auto': on for the offset-free and constrained laws
+wherever the host runs the valve rule, the sim and link backends); the uno32 board keeps its
+own rule. docs/identification_and_design.md has the figures (``benchmarks/bench_valve.py``).
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from elps.acquisition.config import RigConfig
+from elps.acquisition.config import ControllerConfig, RigConfig
 from elps.acquisition.control.model import zoh
 from elps.acquisition.sim.rig import (
     N_STATES,
@@ -47,14 +50,17 @@ from elps.acquisition.sim.rig import (
     X2,
     continuous_matrices,
 )
-from elps.acquisition.valve import ValveLogic
+from elps.acquisition.valve import ScheduledValve
 from elps.errors import InputError
 from elps.units import M_PER_MM, PA_PER_CMH2O
 
 TAIL_TICKS = 60
 """Ticks after the perturbation over which its effect is still weighed (0.375 s at 160 Hz)."""
-SPEED_TICKS = 32
-"""Ticks over which the stages' speed for the toggle prediction is averaged."""
+COMPENSATIONS = ("none", "feedforward")
+AUTO_KINDS = ("offset_free", "constrained")
+"""The laws 'auto' compensates (the paper law is left as published)."""
+HOST_VALVE_BACKENDS = ("sim", "link")
+"""The backends whose valve rule runs on the host (the uno32 board runs its own)."""
 
 
 @dataclass(frozen=True)
@@ -143,77 +149,88 @@ def design_switch_feedforward(
 
 class SwitchCompensated:
     """A per-tick law (``MPCController``, ``OffsetFreeMPC``, ``ConstrainedMPC``, ...) with the
-    valve-switch feedforward added to its commands.
+    valve-switch feedforward added to its commands around each scheduled toggle.
 
-    The loop calls ``observe_stages`` (x1, x2 in mm, valve state) before each ``step``; from
-    them a copy of the valve rule predicts the toggle tick, again every tick: at the stages'
-    mean speed (``ValveLogic.ticks_to_toggle``) plus the displacement that the rows before the
-    toggle add themselves (a row of 0.3 V moves a stage as far as three ticks at its own
-    speed). From ``n_before`` ticks ahead to the last row after the toggle, the command is the
-    law's plus the row times the reference dP, clamped to the law's ``u_limit_V``; the law
-    (its observer included) sees only its own command. Every other attribute is the wrapped
-    law's.
+    ``valve`` is the loop's valve (``run_protocol(..., valve=...)``), updated by the loop
+    before each ``step``; its ``ticks_from_toggle`` places the tick exactly. From ``n_before``
+    ticks before the toggle to the last row after it, the command is the law's plus the row
+    times the reference dP (of the tick the command acts on), clamped to the law's
+    ``u_limit_V`` and, for a law with a rate bound (``limits.du_limit_V``), to that bound
+    from the last command given. The law (its observer included) sees only its own commands,
+    so it does not fight the perturbation: only what remains of the transient reaches it,
+    through the measurements. Every other attribute is the wrapped law's.
     """
 
     def __init__(
-        self,
-        controller: Any,
-        feedforward: SwitchFeedforward,
-        toggle_mm: float,
-        servo_gain_mm_s_per_V: tuple[float, float],
+        self, controller: Any, feedforward: SwitchFeedforward, valve: ScheduledValve
     ) -> None:
+        if valve.lead_ticks < feedforward.n_before:
+            raise InputError(
+                f"valve.lead_ticks = {valve.lead_ticks}: the feedforward starts "
+                f"{feedforward.n_before} ticks before the toggle; expected at least that"
+            )
         self.controller = controller
         self.feedforward = feedforward
-        self._mm_per_V_tick = np.asarray(servo_gain_mm_s_per_V, float) * controller.gains.model.Ts
-        self._valve = ValveLogic(toggle_mm)
-        self._inner_observe = getattr(controller, "observe_stages", None)
-        self._history: deque[tuple[float, float]] = deque(maxlen=SPEED_TICKS)
-        self._offset: int | None = None  # ticks from the toggle tick, while planned
-        self._scale_cmH2O = 0.0  # the reference dP of the last step
+        self.valve = valve
+        limits = getattr(controller, "limits", None)
+        self._du_limit_V = getattr(limits, "du_limit_V", None)
+        self._u_last: np.ndarray | None = None
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.controller, name)
 
-    def observe_stages(self, x1_mm: float, x2_mm: float, valve_on: bool) -> None:
-        """This tick's stage positions (mm) and valve state (after the loop's valve update)."""
-        if self._inner_observe is not None:
-            self._inner_observe(x1_mm, x2_mm, valve_on)
-        ff = self.feedforward
-        toggled = self._valve.update(x1_mm, x2_mm)
-        if toggled or bool(valve_on) != self._valve.on:
-            self._valve.on = bool(valve_on)  # the loop's valve is the truth
-            self._offset = 0
-        elif self._offset is not None and self._offset >= 0:
-            self._offset += 1  # after the toggle: run the rows out
-        elif len(self._history) == self._history.maxlen:
-            # the stages' mean speed: a one-tick difference follows the commands' ripple
-            (x1_old, x2_old), ticks = self._history[0], len(self._history)
-            dx = ((x1_mm - x1_old) / ticks, (x2_mm - x2_old) / ticks)
-            self._offset = self._planned_offset(x1_mm, x2_mm, dx)
-        self._history.append((x1_mm, x2_mm))
-        if self._offset is not None and self._offset >= len(ff.du_per_cmH2O) - ff.n_before:
-            self._offset = None
-
-    def _planned_offset(self, x1_mm: float, x2_mm: float, dx_mm: tuple[float, float]) -> int | None:
-        """-j if the rule toggles within j <= n_before ticks, the stages moving at ``dx_mm``
-        per tick from positions shifted by the rows the j ticks would apply; None if not."""
-        ff = self.feedforward
-        for j in range(1, ff.n_before + 1):
-            rows = ff.du_per_cmH2O[ff.n_before - j : ff.n_before] * self._scale_cmH2O
-            drives = rows[:, ::-1] if self._valve.on else rows
-            shift = drives.sum(axis=0) * self._mm_per_V_tick
-            x1, x2 = x1_mm + shift[0], x2_mm + shift[1]
-            if self._valve.ticks_to_toggle(x1, x2, *dx_mm, within=j) is not None:
-                return -j
-        return None
-
     def step(self, y: Any, Yd: Any) -> np.ndarray:
         """The law's command for this tick plus the feedforward (V, plant order)."""
-        self._scale_cmH2O = float(np.asarray(Yd)[0, 0])
         u = self.controller.step(y, Yd)
-        if self._offset is None:
-            return u
         ff = self.feedforward
-        du = ff.du_per_cmH2O[self._offset + ff.n_before] * self._scale_cmH2O
-        limit = self.controller.u_limit_V
-        return np.minimum(np.maximum(u + du, -limit), limit)
+        offset = self.valve.ticks_from_toggle()
+        if offset is not None and -ff.n_before <= offset < len(ff.du_per_cmH2O) - ff.n_before:
+            limit = self.controller.u_limit_V
+            u = u + ff.du_per_cmH2O[offset + ff.n_before] * float(np.asarray(Yd)[0, 0])
+            if self._du_limit_V is not None and self._u_last is not None:
+                u = np.clip(u, self._u_last - self._du_limit_V, self._u_last + self._du_limit_V)
+            u = np.minimum(np.maximum(u, -limit), limit)
+        self._u_last = u
+        return u
+
+    def switch_metadata(self) -> dict[str, Any]:
+        """What the run's metadata records of the compensation."""
+        ff = self.feedforward
+        return {
+            "compensation": "feedforward",
+            "lead_ticks": self.valve.lead_ticks,
+            "n_before": ff.n_before,
+            "du_V_per_cmH2O": ff.du_per_cmH2O.tolist(),
+            "model_peak_per_cmH2O": {"without": ff.peak_before, "with": ff.peak_after},
+        }
+
+
+def resolve_compensation(cfg: ControllerConfig, kind: str, backend: str) -> str:
+    """``cfg.valve_compensation`` with 'auto' resolved for the law ``kind`` on ``backend``:
+    'feedforward' for the offset-free and constrained laws where the host runs the valve rule
+    (sim, link), 'none' otherwise. Refused: 'feedforward' on the uno32 backend, whose board
+    (mode c) or open-loop modes (no valve switching) leave the host no toggle to schedule."""
+    choice = cfg.valve_compensation
+    if choice == "auto":
+        return "feedforward" if kind in AUTO_KINDS and backend in HOST_VALVE_BACKENDS else "none"
+    if choice == "feedforward" and backend not in HOST_VALVE_BACKENDS:
+        raise InputError(
+            f"controller.valve_compensation: feedforward needs the host to run the valve "
+            f"rule; on the {backend} backend the board runs its own (or none), so use none or "
+            "auto, or the link backend"
+        )
+    return choice
+
+
+def compensate_switches(
+    controller: Any, kind: str, cfg: ControllerConfig, rig: RigConfig, backend: str, Ts: float
+) -> tuple[Any, ScheduledValve | None]:
+    """The run's law and its valve: with the compensation ``resolve_compensation`` chooses,
+    ``controller`` wrapped in ``SwitchCompensated`` (the feedforward designed on ``rig`` at
+    tick ``Ts`` s) and the scheduled valve the loop must run (``run_protocol(valve=...)``);
+    without, ``controller`` and None (the loop's plain rule)."""
+    if resolve_compensation(cfg, kind, backend) == "none":
+        return controller, None
+    feedforward = design_switch_feedforward(rig, Ts)
+    valve = ScheduledValve(rig.valve_toggle_mm, lead_ticks=feedforward.n_before)
+    return SwitchCompensated(controller, feedforward, valve), valve
