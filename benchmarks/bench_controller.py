@@ -2,7 +2,9 @@
 
 The reference model resampled to the paper's 160 Hz loop, the authors' design with Hp = 5
 (and the offset-free law built from it, ``control.kinds.build_controller``), closed on the
-model itself and tracking dP = sin(2 pi 0.2 t), Pavg = 3 cmH2O. Only the step call is timed.
+model itself through the loop's moving average of the outputs
+(``controller.moving_average_samples``, which the offset-free observer models) and tracking
+dP = sin(2 pi 0.2 t), Pavg = 3 cmH2O. Only the step call is timed.
 
     python benchmarks/bench_controller.py [n_calls] [--kinds paper offset_free]
 """
@@ -18,6 +20,7 @@ from elps.acquisition.config import ControllerConfig
 from elps.acquisition.control.design import design
 from elps.acquisition.control.kinds import KINDS, build_controller
 from elps.acquisition.control.model import load_model, reference_model_path
+from elps.acquisition.control.mpc import MovingAverage
 
 LOOP_RATE_HZ = 160.0
 HP = 5
@@ -28,15 +31,18 @@ def time_steps(kind: str, n_calls: int) -> np.ndarray:
     model = load_model(reference_model_path())
     paper = design(model, rate_hz=LOOP_RATE_HZ, Hp=HP)
     plant = paper.model
-    ctrl = build_controller(kind, paper, ControllerConfig(kind=kind))
+    cfg = ControllerConfig(kind=kind)
+    ctrl = build_controller(kind, paper, cfg)
+    ma = MovingAverage(cfg.moving_average_samples, plant.p)
     t = np.arange(n_calls + HP + 1) / LOOP_RATE_HZ
     refs = np.column_stack([np.sin(2 * np.pi * 0.2 * t), np.full_like(t, 3.0)])
     x = np.zeros(plant.n)
+    ma.fill(plant.C @ x)
     ctrl.initialize(plant.C @ x)
     elapsed_ns = np.empty(n_calls)
     clock = time.perf_counter_ns
     for k in range(n_calls):
-        y = plant.C @ x
+        y = ma(plant.C @ x)
         Yd = refs[k + 1 : k + 1 + HP]
         start = clock()
         u = ctrl.step(y, Yd)

@@ -150,10 +150,17 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
     hessian = g.Kcab.T @ g.Q @ g.Kcab + g.R
     # the offset-free cost, (Yd - Kca x - Kd d - Kcab U)' Q (...) + (U - Us)' R (U - Us) with
     # Us = (I kron Tu_r) Yd + (1 kron Tu_d) d, is U' hessian U / 2 - U' (gy Yd - gx x~a) + const
-    n, nd = model.n, design.Bd.shape[1]
+    n_xa = design.A.shape[0]
+
+    def on_xa(*blocks: np.ndarray) -> np.ndarray:
+        """Columns for [x~; d~] as given, zero for the measurement filter's states after them
+        (they enter only the observer, ``offset_free._observer_model``)."""
+        M = np.hstack(blocks)
+        return np.hstack([M, np.zeros((M.shape[0], n_xa - M.shape[1]))])
+
     Qc = g.Kcab.T @ g.Q
     gy = Qc + g.R @ np.kron(np.eye(Hp), design.Tu_r)
-    gx = np.hstack([Qc @ g.Kca, Qc @ design.Kd - g.R @ np.kron(np.ones((Hp, 1)), design.Tu_d)])
+    gx = on_xa(Qc @ g.Kca, Qc @ design.Kd - g.R @ np.kron(np.ones((Hp, 1)), design.Tu_d))
     rho, w = limits.slack_weights
     P = np.zeros((n_z, n_z))
     P[:n_U, :n_U] = hessian
@@ -162,7 +169,7 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
     q0[-1] = w
     qy = np.zeros((n_z, Hp * p))
     qy[:n_U] = -gy
-    qx = np.zeros((n_z, n + nd))
+    qx = np.zeros((n_z, n_xa))
     qx[:n_U] = -gx
 
     lower = [np.full(n_U, -limits.u_limit_V), [0.0]]
@@ -176,7 +183,7 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
         k = A_off.shape[0]
         blocks_A.append((A_off, A_on))
         holds.append(np.full(k, holds_zero))
-        zeros = {"Bx": n + nd, "Bu": m, "Bv": m, "Bs": 2}
+        zeros = {"Bx": n_xa, "Bu": m, "Bv": m, "Bs": 2}
         given = {"Bx": Bx, "Bu": Bu, "Bv": Bv, "Bs": Bs}
         blocks_b.append(
             (np.asarray(lo, float), np.asarray(hi, float))
@@ -208,7 +215,7 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
     if limits.pressure_limit_cmH2O is not None:
         # P1, P2 of each predicted step: M [dP; Pavg], M = [[1/2, 1], [-1/2, 1]]
         M = np.kron(np.eye(Hp), np.array([[0.5, 1.0], [-0.5, 1.0]]))
-        free = M @ np.hstack([g.Kca, design.Kd])  # the predictions' part from x~a
+        free = M @ on_xa(g.Kca, design.Kd)  # the predictions' part from x~a
         forced = M @ g.Kcab
         lim = np.full(2 * Hp, limits.pressure_limit_cmH2O)
         A_up = np.hstack([forced, -np.ones((2 * Hp, 1))])  # P - s <= lim - free
@@ -222,7 +229,7 @@ def build_qp(design: OffsetFreeDesign, limits: Limits) -> ConstrainedQP:
     else:
         A_off = A_on = np.zeros((0, n_z))
         lo = hi = np.zeros(0)
-        Bx, Bu, Bv, Bs = np.zeros((0, n + nd)), np.zeros((0, m)), np.zeros((0, m)), np.zeros((0, 2))
+        Bx, Bu, Bv, Bs = np.zeros((0, n_xa)), np.zeros((0, m)), np.zeros((0, m)), np.zeros((0, 2))
     return ConstrainedQP(
         P=P,
         q0=q0,

@@ -65,6 +65,7 @@ from elps.acquisition.control.mpc import (
 )
 from elps.acquisition.control.offset_free import (
     DEFAULT_DISTURBANCE_QN,
+    DEFAULT_FILTER_SAMPLES,
     DISTURBANCE_MODELS,
     OffsetFreeDesign,
     offset_free_from,
@@ -137,7 +138,10 @@ class Design:
 
     def offset_free(self) -> OffsetFreeDesign:
         """The offset-free law on these gains with this design's disturbance model (the law of
-        'offset_free', and the cost of 'constrained'); InputError if it cannot be designed."""
+        'offset_free', and the cost of 'constrained') for outputs averaged over
+        ``DEFAULT_FILTER_SAMPLES`` ticks (a run builds it for its protocol's
+        ``controller.moving_average_samples``, ``control.kinds``); InputError if it cannot be
+        designed."""
         return offset_free_from(self, {"disturbance": self.disturbance, "Qd": self.disturbance_Qn})
 
 
@@ -472,7 +476,9 @@ def write_offset_free_c(
         f"ELPS offset-free MPC (elps-design, elps {elps.__version__})\n"
         f"model: {source or 'in memory'}, n = {design.model.n}, loop rate "
         f"{design.rate_hz:.6g} Hz, Hp = {design.Hp}, {design.disturbance} disturbance, "
-        f"Qd = {design.disturbance_Qn:g}"
+        f"Qd = {design.disturbance_Qn:g}\n"
+        f"y: p1, p2 averaged over the last {DEFAULT_FILTER_SAMPLES} ticks, as the observer "
+        "models them"
     )
     return write_c_reference(design.offset_free(), folder, u_limit_V, comment)
 

@@ -125,7 +125,11 @@ def build_controller(
     if kind == "paper":
         controller = MPCController(design.gains, design.L, cfg.u_limit_V)
         return DelayCompensatedMPC(controller) if command_delay_ticks else controller
-    settings = {"disturbance": cfg.disturbance, "Qd": cfg.disturbance_Qn}
+    settings = {
+        "disturbance": cfg.disturbance,
+        "Qd": cfg.disturbance_Qn,
+        "filter_samples": cfg.moving_average_samples,
+    }
     if kind == "offset_free":
         return OffsetFreeMPC(offset_free_from(design, settings), cfg.u_limit_V, command_delay_ticks)
     if kind == "constrained":

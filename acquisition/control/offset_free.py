@@ -29,7 +29,13 @@ Each tick, from the estimate (x~, d~):
 
   whose first move is the linear law u = Fy Yd - Fx x~a, x~a = [x~; d~];
 - the Kalman predictor of Eq. 8 on the augmented model, with the authors' noise on the input
-  (Qn through H) and a random walk of covariance Qd per sample on d.
+  (Qn through H) and a random walk of covariance Qd per sample on d. The outputs it sees are
+  the loop's moving average of ``filter_samples`` ticks (``controller.moving_average_samples``,
+  7 by default), so its model carries that filter too (``_observer_model``: p (N - 1) more
+  states, the past outputs the average still holds); the law and the targets act on the
+  plant's own outputs. Unmodelled, the filter's ~(N - 1) / 2 ticks of lag gave a 5.4 Hz
+  ripple that grew on a rig faster than its model (docs/identification_and_design.md, "On a
+  rig that differs from its model").
 
 At rest on a constant reference the cost reaches zero only at (x~, u) = (x_s, u_s), and the
 observer's innovation is zero only when y = C x~ + Cd d~: so the measured outputs equal the
@@ -57,6 +63,9 @@ DISTURBANCE_MODELS = ("input", "output")
 #: Random-walk covariance of the disturbance per sample (V^2 for an input disturbance,
 #: cmH2O^2 for an output one), tuned on the simulated rig under the authors' model.
 DEFAULT_DISTURBANCE_QN = 1e-5
+#: The moving average (ticks) on p1, p2 before the controller sees them: the protocol's
+#: default ``controller.moving_average_samples`` and the original firmware's.
+DEFAULT_FILTER_SAMPLES = 7
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,10 +79,15 @@ class OffsetFreeDesign:
     target : (n + m, n + p) inverse of [[I - G, -H], [C, 0]].
     Tu_r, Tu_d : (m, p), (m, nd): the target input u_s = Tu_r r + Tu_d d.
     Fy : (m, Hp p) gain on the stacked references Yd.
-    Fx : (m, n + nd) gain on the augmented estimate: u = Fy Yd - Fx [x~; d~].
-    A, B, Ca : the augmented model, (n + nd, n + nd), (n + nd, m), (p, n + nd).
-    L : (n + nd, p) Kalman predictor gain of the augmented model.
+    Fx : (m, na) gain on the augmented estimate: u = Fy Yd - Fx [x~; d~; z~].
+    A, B, Ca : the observer's model, (na, na), (na, m), (p, na), na = n + nd + nf: state
+        [x~; d~; z~], z the nf = p (filter_samples - 1) past outputs the loop's moving average
+        holds; Ca gives the filtered (measured) outputs.
+    Cy : (p, na) the plant's outputs C x~ + Cd d~ from the same state (``y_hat``).
+    L : (na, p) Kalman predictor gain of that model.
     Qn, Qd, Rn : noise covariances behind L: input (m, m), disturbance (nd, nd), output (p, p).
+    filter_samples : length N of the moving average on the measured outputs (1: none).
+    Fx has zero columns for z: the law acts from [x~; d~].
     """
 
     gains: MPCGains
@@ -89,10 +103,12 @@ class OffsetFreeDesign:
     A: np.ndarray
     B: np.ndarray
     Ca: np.ndarray
+    Cy: np.ndarray
     L: np.ndarray
     Qn: np.ndarray
     Qd: np.ndarray
     Rn: np.ndarray
+    filter_samples: int = 1
 
     @property
     def model(self) -> StateSpaceModel:
@@ -122,6 +138,7 @@ class OffsetFreeDesign:
             "kalman_Qn": self.Qn.tolist(),
             "kalman_Qd": self.Qd.tolist(),
             "kalman_Rn": self.Rn.tolist(),
+            "filter_samples": self.filter_samples,
         }
 
 
@@ -192,6 +209,35 @@ def _target_inverse(model: StateSpaceModel) -> np.ndarray:
     return t[:, None] * np.linalg.inv(B) / t[None, :]
 
 
+def _observer_model(
+    model: StateSpaceModel, Bd: np.ndarray, Cd: np.ndarray, filter_samples: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, Ca) of the observer's model: the plant with the disturbance, and the moving
+    average of ``filter_samples`` ticks that the loop applies to p1, p2 before the controller
+    sees them (``loop.run_protocol``). Unmodelled, that filter is ~(N - 1) / 2 ticks of phase
+    lag the observer does not know of: a ripple that grows on a rig faster than its model.
+
+    The state is [x; d; z] with z_j = C x[k - j] (j = 1..N-1, the past outputs the average
+    still holds), and the measured outputs are (C x + sum_j z_j) / N + Cd d.
+    """
+    if isinstance(filter_samples, bool) or not isinstance(filter_samples, int | np.integer):
+        raise InputError(
+            f"filter_samples: expected a whole number of ticks, got {filter_samples!r}"
+        )
+    if filter_samples < 1:
+        raise InputError(f"filter_samples: expected at least 1 tick, got {filter_samples}")
+    n, m, p, nd = model.n, model.m, model.p, Bd.shape[1]
+    nf = p * (filter_samples - 1)
+    A = np.zeros((n + nd + nf, n + nd + nf))
+    A[:n, :n], A[:n, n : n + nd], A[n : n + nd, n : n + nd] = model.G, Bd, np.eye(nd)
+    if nf:
+        A[n + nd : n + nd + p, :n] = model.C  # z_1[k+1] = C x[k]
+        A[n + nd + p :, n + nd : -p] = np.eye(nf - p)  # z_j[k+1] = z_(j-1)[k]
+    B = np.vstack([model.H, np.zeros((nd + nf, m))])
+    Ca = np.hstack([model.C, Cd * filter_samples, np.tile(np.eye(p), filter_samples - 1)])
+    return A, B, Ca / filter_samples
+
+
 def _covariance(name: str, value: Any, size: int) -> np.ndarray:
     """(size, size) positive definite covariance from a number q (q I), a diagonal or a matrix."""
     try:
@@ -221,6 +267,7 @@ def design_offset_free(
     *,
     disturbance: str = "input",
     Qd: Any = DEFAULT_DISTURBANCE_QN,
+    filter_samples: int = 1,
 ) -> OffsetFreeDesign:
     """Design the offset-free MPC (module docstring) for ``model`` at its own rate.
 
@@ -233,10 +280,14 @@ def design_offset_free(
     disturbance : "input" (default) or "output".
     Qd : disturbance random-walk covariance per sample: a number (q I), a diagonal or a
         matrix; larger estimates the disturbance faster and noisier.
+    filter_samples : the moving average (ticks) the loop applies to the outputs before the
+        controller sees them (``controller.moving_average_samples``; 1: none), modelled in
+        the observer (``_observer_model``).
 
     Refused with InputError (the reason named): a disturbance model that is not detectable,
     a model with m != p or a singular DC gain, weights ``design_mpc`` refuses, a Qd that is not
-    positive definite, noise covariances with no stabilising Kalman solution.
+    positive definite, noise covariances with no stabilising Kalman solution, a
+    ``filter_samples`` that is not a whole number >= 1.
     """
     _check_square(model)
     Bd, Cd = disturbance_matrices(model, disturbance)
@@ -267,10 +318,10 @@ def design_offset_free(
     Fd = K1 @ Kd - KR @ np.kron(np.ones((Hp, 1)), Tu_d)
     Fx = np.hstack([K1 @ gains.Kca, Fd])
 
-    A = np.block([[model.G, Bd], [np.zeros((nd, n)), np.eye(nd)]])
-    B = np.vstack([model.H, np.zeros((nd, m))])
-    Ca = np.hstack([model.C, Cd])
-    W = scipy.linalg.block_diag(model.H @ Qn @ model.H.T, Qd)
+    A, B, Ca = _observer_model(model, Bd, Cd, filter_samples)
+    nf = A.shape[0] - n - nd
+    Fx = np.hstack([Fx, np.zeros((m, nf))])
+    W = scipy.linalg.block_diag(model.H @ Qn @ model.H.T, Qd, np.zeros((nf, nf)))
     try:
         P = scipy.linalg.solve_discrete_are(A.T, Ca.T, W, Rn)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -291,10 +342,12 @@ def design_offset_free(
         A=A,
         B=B,
         Ca=Ca,
+        Cy=np.hstack([model.C, Cd, np.zeros((p, nf))]),
         L=L,
         Qn=Qn,
         Qd=Qd,
         Rn=Rn,
+        filter_samples=filter_samples,
     )
 
 
@@ -322,7 +375,7 @@ class OffsetFreeMPC:
         self.command_delay_ticks = command_delay_ticks
         self._Fy = design.Fy
         self._Fx = design.Fx
-        self._Ca = design.Ca
+        self._Cy = design.Cy
         self._B = design.B
         self._L = design.L
         self._A_minus_LC = design.A - design.L @ design.Ca
@@ -344,18 +397,20 @@ class OffsetFreeMPC:
 
     @property
     def x_hat(self) -> np.ndarray:
-        """Augmented estimate [x~; d~] (n + nd,), a copy."""
+        """Augmented estimate [x~; d~; z~] (na,), a copy (``OffsetFreeDesign``)."""
         return self._x.copy()
 
     @property
     def d_hat(self) -> np.ndarray:
         """Estimated disturbance d~ (nd,): V per drive (input) or cmH2O per output (output)."""
-        return self._x[self.design.model.n :].copy()
+        n = self.design.model.n
+        return self._x[n : n + self.design.Bd.shape[1]].copy()
 
     @property
     def y_hat(self) -> np.ndarray:
-        """Estimated outputs C x~ + Cd d~ (p,) = [dP, Pavg] in cmH2O."""
-        return self._Ca.dot(self._x)
+        """Estimated plant outputs C x~ + Cd d~ (p,) = [dP, Pavg] in cmH2O (before the loop's
+        moving average)."""
+        return self._Cy.dot(self._x)
 
     def initialize(self, y: Any) -> np.ndarray:
         """Set [x~; d~] to the observer's fixed point for constant outputs ``y`` and u = 0, as
@@ -420,7 +475,9 @@ class OffsetFreeMPC:
 def offset_free_from(design: Any, settings: Mapping[str, Any] | None = None) -> OffsetFreeDesign:
     """The offset-free MPC with the model, horizon, weights and noise covariances of a paper
     design (``control.design.Design``: from a protocol or a gains.json), plus ``settings``:
-    ``disturbance`` ("input") and ``Qd`` (``DEFAULT_DISTURBANCE_QN``)."""
+    ``disturbance`` ("input"), ``Qd`` (``DEFAULT_DISTURBANCE_QN``) and ``filter_samples``
+    (``DEFAULT_FILTER_SAMPLES``: the loop's moving average, ``controller.moving_average_samples``).
+    """
     settings = dict(settings or {})
     g = design.gains
     return design_offset_free(
@@ -432,11 +489,13 @@ def offset_free_from(design: Any, settings: Mapping[str, Any] | None = None) -> 
         design.Rn,
         disturbance=settings.get("disturbance", "input"),
         Qd=settings.get("Qd", DEFAULT_DISTURBANCE_QN),
+        filter_samples=settings.get("filter_samples", DEFAULT_FILTER_SAMPLES),
     )
 
 
 __all__ = [
     "DEFAULT_DISTURBANCE_QN",
+    "DEFAULT_FILTER_SAMPLES",
     "DISTURBANCE_MODELS",
     "OffsetFreeDesign",
     "OffsetFreeMPC",

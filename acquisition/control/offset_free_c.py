@@ -5,7 +5,9 @@ The explicit law of ``control.offset_free`` is, per tick (no command delay, as o
     u  = clamp(Fy Yd - Fx xa, +-U_LIMIT_V)            Yd: references k+1..k+Hp, (Hp p,)
     xa = Ad xa + B u + L y                            Ad = A - L Ca
 
-with xa = [x~; d~] the augmented estimate (NA = n + nd values). ``format_offset_free_header``
+with xa = [x~; d~; z~] the augmented estimate (NA = n + nd + nf values; z~ the past outputs
+of the moving average on y that the observer models, ``offset_free._observer_model``: y is
+the firmware's averaged p1, p2, as the host loop's is). ``format_offset_free_header``
 writes Fy, Fx, Ad, B, L, Ca and the sizes as C arrays of ``elps_real`` (``double`` unless the
 firmware defines ``ELPS_REAL`` before including it, e.g. as float) printed with 17 significant
 digits, so that a double reads back exactly the designed value. ``C_SOURCE`` is the tick
@@ -85,7 +87,7 @@ def format_offset_free_header(design: OffsetFreeDesign, u_limit_V: float, commen
         "#define ELPS_REAL double",
         "#endif",
         "typedef ELPS_REAL elps_real;",
-        f"#define NA {na}  /* augmented states: n model states + nd disturbances */",
+        f"#define NA {na}  /* augmented states: model, disturbances, moving average */",
         f"#define M {m}   /* inputs u1, u2 (V) */",
         f"#define P {p}   /* outputs dP, Pavg (cmH2O) */",
         f"#define HP {design.Hp}  /* prediction horizon (ticks) */",

@@ -11,6 +11,8 @@ import yaml
 from conftest import small_protocol
 
 import elps
+from elps.acquisition.config import ControllerConfig
+from elps.acquisition.control.constrained import ConstrainedMPC, Limits
 from elps.acquisition.control.delay import DelayCompensatedMPC
 from elps.acquisition.control.model import (
     StateSpaceModel,
@@ -21,11 +23,16 @@ from elps.acquisition.control.model import (
 from elps.acquisition.control.mpc import (
     AUTHORS_KALMAN_QN,
     AUTHORS_KALMAN_RN,
+    MovingAverage,
     MPCController,
     authors_weights,
     design_authors,
 )
-from elps.acquisition.control.offset_free import OffsetFreeMPC, design_offset_free
+from elps.acquisition.control.offset_free import (
+    DEFAULT_FILTER_SAMPLES,
+    OffsetFreeMPC,
+    design_offset_free,
+)
 from elps.acquisition.protocol import ProtocolError, parse_protocol, sample_protocol_path
 from elps.acquisition.session import SerialOptions, acquire
 from elps.errors import InputError
@@ -117,6 +124,77 @@ def test_unmodelled_input_offset_paper_law_misses_offset_free_holds(loop_model, 
     np.testing.assert_allclose(offset_free.d_hat, offset, atol=1e-4)
 
 
+# --- the loop's moving average in the observer's model -----------------------------------
+
+
+def filtered_closed_loop(model, controller, refs, input_offset_V, filter_samples):
+    """True outputs C x (n, p) and the controller's y_hat after each tick (n, p: its
+    prediction of the next tick's outputs) on ``model`` with
+    ``input_offset_V`` on each drive, the controller seeing the outputs through the loop's
+    moving average of ``filter_samples`` ticks (primed with the first reading, as the loop
+    does). ``refs`` (n + HP + 1, p)."""
+    n = len(refs) - HP - 1
+    x = np.zeros(model.n)
+    ma = MovingAverage(filter_samples, model.p)
+    ma.fill(model.C @ x)
+    controller.initialize(model.C @ x)
+    ys, y_hats = np.empty((n, model.p)), np.empty((n, model.p))
+    for k in range(n):
+        ys[k] = model.C @ x
+        u = controller.step(ma(ys[k]), refs[k + 1 : k + 1 + HP])
+        y_hats[k] = controller.y_hat
+        x = model.G @ x + model.H @ (u + input_offset_V)
+    return ys, y_hats
+
+
+def test_the_observer_sees_through_the_loops_moving_average(loop_model):
+    """The controller is given the loop's 7-tick average of the outputs, on a sine in dP with
+    an unmodelled drive offset. Told of the filter, its estimate of the plant's own outputs
+    (y_hat, one tick ahead) converges to them exactly (1e-6 cmH2O after 3 s) and the 2 Hz
+    sine is tracked five times closer (0.02 against 0.23 cmH2O at most); the design without
+    it is off by more than 1e-3 cmH2O."""
+    t = np.arange(int(6 / LOOP_TS_S) + HP + 1) * LOOP_TS_S
+    refs = np.column_stack([1 + np.sin(2 * np.pi * 2.0 * t), np.full_like(t, 3.0)])
+    offset = np.array([0.02, -0.01])
+    late = slice(int(3 / LOOP_TS_S), None)
+    estimate_error, tracking_error = {}, {}
+    for samples in (1, 7):
+        ctrl = OffsetFreeMPC(authors_offset_free(loop_model, filter_samples=samples))
+        ys, y_hats = filtered_closed_loop(loop_model, ctrl, refs, offset, 7)
+        estimate_error[samples] = np.abs(y_hats[:-1] - ys[1:])[late].max()
+        tracking_error[samples] = np.abs(ys - refs[: len(ys)])[late].max()
+        if samples == 7:
+            np.testing.assert_allclose(ctrl.d_hat, offset, atol=1e-6)
+    assert estimate_error[7] < 1e-6 < 1e-3 < estimate_error[1]
+    assert tracking_error[7] < tracking_error[1] / 5
+
+
+def test_the_filter_states_enter_the_observer_only(loop_model):
+    """Seven ticks of average on p = 2 outputs: 12 more observer states; the law has zero
+    gain on them, the estimated outputs are C x~ + Cd d~ and the measured ones their mean."""
+    plain = authors_offset_free(loop_model)
+    design = authors_offset_free(loop_model, filter_samples=7)
+    n, na = loop_model.n, plain.A.shape[0]
+    assert design.A.shape == (na + 12, na + 12) and design.L.shape == (na + 12, 2)
+    np.testing.assert_array_equal(design.Fx[:, :na], plain.Fx)
+    np.testing.assert_array_equal(design.Fx[:, na:], 0.0)
+    np.testing.assert_array_equal(design.Cy[:, :na], plain.Ca)
+    np.testing.assert_allclose(design.Ca[:, :n], loop_model.C / 7, rtol=1e-15)
+    assert np.all(np.abs(np.linalg.eigvals(design.A - design.L @ design.Ca)) < 1)
+    assert design.to_dict()["filter_samples"] == 7
+
+
+def test_with_the_filter_constrained_without_active_limits_is_the_offset_free_law(loop_model):
+    design = authors_offset_free(loop_model, filter_samples=7)
+    free, constrained = OffsetFreeMPC(design), ConstrainedMPC(design, Limits())
+    t = np.arange(600) * LOOP_TS_S
+    refs = np.column_stack([np.sin(2 * np.pi * 0.5 * t), 3 + 0.5 * np.cos(2 * np.pi * 0.2 * t)])
+    offset = np.array([0.02, -0.01])
+    ys_free, _ = filtered_closed_loop(loop_model, free, refs, offset, 7)
+    ys_constrained, _ = filtered_closed_loop(loop_model, constrained, refs, offset, 7)
+    np.testing.assert_allclose(ys_constrained, ys_free, atol=1e-9)
+
+
 def test_output_disturbance_model_removes_an_output_offset():
     """A sensor offset (+0.1 cmH2O on dP) read by an output-disturbance design: the measured
     output reaches the reference (the true one is off by the offset, which no feedback sees)."""
@@ -160,6 +238,8 @@ def test_input_disturbance_through_a_zero_at_one_is_refused():
         ({"Qd": 0.0}, "Qd: expected a positive definite covariance"),
         ({"Qd": [1e-5, -1e-5]}, "Qd: expected a positive definite covariance"),
         ({"disturbance": "state"}, "disturbance: expected one of input, output"),
+        ({"filter_samples": 0}, "filter_samples: expected at least 1 tick"),
+        ({"filter_samples": 2.5}, "filter_samples: expected a whole number of ticks"),
     ],
 )
 def test_bad_settings_are_refused(kwargs, message):
@@ -209,7 +289,44 @@ def test_default_is_offset_free_on_the_authors_model(write_protocol, tmp_path):
     assert meta["controller"]["kind"] == "offset_free"
     assert meta["controller"]["disturbance"] == "input"
     assert meta["model"]["order"] == 6  # the authors' model, not the rig's own (8 states)
-    assert np.shape(meta["controller"]["L"]) == (8, 2)
+    # 6 model states, 2 disturbances, 2 x 6 past outputs of the 7-tick moving average
+    assert np.shape(meta["controller"]["L"]) == (20, 2)
+    assert meta["controller"]["filter_samples"] == 7
+
+
+def test_the_observer_models_the_protocols_moving_average(write_protocol, tmp_path):
+    """controller.moving_average_samples: 3 gives 2 x 2 filter states (and the metadata
+    says so); the default length is the design's default (gains files, C header)."""
+    assert ControllerConfig().moving_average_samples == DEFAULT_FILTER_SAMPLES
+    controller = {"kind": "constrained", "moving_average_samples": 3}
+    run = acquire(write_protocol(small_protocol(controller=controller)), tmp_path / "run",
+                  progress=False)  # fmt: skip
+    meta = json.loads((run.run_dir / "metadata.json").read_text())["controller"]
+    assert meta["filter_samples"] == 3 and np.shape(meta["L"]) == (12, 2)
+
+
+@pytest.mark.slow
+def test_on_a_stiffer_rig_offset_free_stays_five_times_better(write_protocol, tmp_path):
+    """Issue 12's mismatch table, its hardest cell: side compliances halved (a plant faster
+    than the authors' model). RMS of the true dP error after 1 s of a constant, a dP step
+    and a Pavg sine: offset-free at least 5 times below the paper law (0.24 cmH2O, a bias);
+    with the moving average left out of its observer it was 2.6 times (5.5 now)."""
+    stages = [
+        {"name": "constant", "duration_s": 6, "dP": 1, "Pavg": 3},
+        {"name": "step", "duration_s": 6, "dP": {"type": "step", "before": 1, "after": 2,
+         "at_s": 2}, "Pavg": 3},
+        {"name": "sine", "duration_s": 6, "dP": 1, "Pavg": {"type": "sines", "offset": 3,
+         "components": [{"amplitude": 1, "frequency_hz": 0.25}]}},
+    ]  # fmt: skip
+    rig = {"side_compliance_m3_per_Pa": [2.135e-12, 1.91e-12]}
+    rms = {}
+    for kind in ("paper", "offset_free"):
+        data = small_protocol(*stages, rig=rig, controller={"model": "reference", "kind": kind})
+        ds = elps.open_run(acquire(write_protocol(data, f"{kind}.yaml"), tmp_path / kind,
+                                   progress=False).run_dir)  # fmt: skip
+        err = (ds.true_dP - ds.dP_ref).values[ds.time.values > 1.0]
+        rms[kind] = float(np.sqrt(np.mean(err**2)))
+    assert rms["offset_free"] * 5 <= rms["paper"]
 
 
 def test_delayed_offset_free_on_the_sim_holds_the_reference(write_protocol, tmp_path):

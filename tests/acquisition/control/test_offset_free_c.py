@@ -10,8 +10,17 @@ import numpy as np
 import pytest
 
 from elps.acquisition.control.model import load_model, reference_model_path
-from elps.acquisition.control.mpc import AUTHORS_KALMAN_QN, AUTHORS_KALMAN_RN, authors_weights
-from elps.acquisition.control.offset_free import OffsetFreeMPC, design_offset_free
+from elps.acquisition.control.mpc import (
+    AUTHORS_KALMAN_QN,
+    AUTHORS_KALMAN_RN,
+    MovingAverage,
+    authors_weights,
+)
+from elps.acquisition.control.offset_free import (
+    DEFAULT_FILTER_SAMPLES,
+    OffsetFreeMPC,
+    design_offset_free,
+)
 from elps.acquisition.control.offset_free_c import write_c_reference
 
 HP = 5
@@ -40,11 +49,20 @@ int main(void)
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 def test_c_reference_tick_matches_the_python_controller(tmp_path):
     """A closed loop on the authors' model with an unmodelled drive offset, a sine in dP and
-    a drive pushed into its clamp (u_limit 0.2 V): the C tick's u equals Python's within
-    1e-9 V at every one of 800 ticks."""
+    a drive pushed into its clamp (u_limit 0.2 V), the outputs through the firmware's 7-tick
+    moving average that the observer models: the C tick's u equals Python's within 1e-9 V at
+    every one of 800 ticks."""
     model = load_model(reference_model_path()).resample(1 / 160)
     Q, R = authors_weights(HP)
-    design = design_offset_free(model, HP, Q, R, AUTHORS_KALMAN_QN, AUTHORS_KALMAN_RN)
+    design = design_offset_free(
+        model,
+        HP,
+        Q,
+        R,
+        AUTHORS_KALMAN_QN,
+        AUTHORS_KALMAN_RN,
+        filter_samples=DEFAULT_FILTER_SAMPLES,
+    )
     write_c_reference(design, tmp_path, u_limit_V=0.2, comment="test")
     (tmp_path / "driver.c").write_text(DRIVER)
     exe = tmp_path / "tick"
@@ -59,11 +77,13 @@ def test_c_reference_tick_matches_the_python_controller(tmp_path):
     refs = np.column_stack([2 * np.sin(2 * np.pi * 1.0 * t), np.full_like(t, 3.0)])
     x = np.zeros(model.n)
     y0 = model.C @ x
+    ma = MovingAverage(DEFAULT_FILTER_SAMPLES, 2)
+    ma.fill(y0)
     ctrl.initialize(y0)
     lines = [str(n), " ".join(f"{v:.17g}" for v in y0)]
     expected = np.empty((n, 2))
     for k in range(n):
-        y = model.C @ x
+        y = ma(model.C @ x)
         Yd = refs[k + 1 : k + 1 + HP]
         expected[k] = ctrl.step(y, Yd)
         lines.append(" ".join(f"{v:.17g}" for v in np.concatenate([y, Yd.ravel()])))
