@@ -39,6 +39,10 @@ def test_lower_envelope_recovers_offset_drift_and_event_times():
     assert np.max(np.abs(error)) < 2e-5  # the fastest deliveries pin the line to ~us
     assert fit.residual_min_s == pytest.approx(0.0, abs=1e-12)  # a support line
     assert fit.residual_median_s == pytest.approx(0.0003 * np.log(2), rel=0.1)
+    # above the support line the residuals are the exponential delays: quantile q at
+    # -0.3 ms ln(1 - q), RMS sqrt(2) x 0.3 ms
+    assert fit.residual_p99_s == pytest.approx(0.0003 * np.log(100), rel=0.1)
+    assert fit.residual_rms_s == pytest.approx(0.0003 * np.sqrt(2), rel=0.1)
 
 
 def test_lower_envelope_ignores_impossible_early_arrivals_and_long_delays():

@@ -17,12 +17,14 @@ from elps.acquisition.control.model import StateSpaceModel, load_model
 from elps.acquisition.identification import estimator
 from elps.acquisition.identification.excitation import random_binary
 from elps.acquisition.identification.workflow import (
+    Record,
     excitation_run,
     frequency_singular_values,
     identify_record,
     mean_syringe_velocity,
     read_record,
     settling_time_s,
+    siso_velocity_model,
 )
 from elps.cli import identify_main
 from elps.errors import InputError
@@ -194,3 +196,30 @@ def test_a_command_delay_is_undone_when_reading_the_record(tmp_path):
     np.testing.assert_allclose(np.median(speed[1:] / record.u[1:-1, 0]), 20.0, rtol=0.05)
     assert np.mean(np.sign(speed) == np.sign(record.u[:-1, 0])) > 0.97
     assert np.mean(np.sign(speed) == np.sign(logged[:-1, 0])) < 0.92
+
+
+def test_siso_model_is_identified_from_the_syringe_velocity_to_dP():
+    """A record whose dP is a known first-order lag of the Eq. A.1 velocity (gain 0.5
+    cmH2O per mm/s, pole 0.9) and whose Pavg is another input's lag (gain 2, pole 0.5): the
+    Appendix A model is dP's, its gain, pole and 2 % settling time those worked out by hand."""
+    rng = np.random.default_rng(7)
+    ts, n = 0.01, 3000
+    v = np.repeat(rng.choice([-1.0, 1.0], n // 10), 10)  # mm/s, held 10 samples
+    other = np.repeat(rng.choice([-1.0, 1.0], n // 7 + 1), 7)[:n]
+    dP, pavg = np.zeros(n), np.zeros(n)
+    for k in range(n - 1):
+        dP[k + 1] = 0.9 * dP[k] + 0.1 * 0.5 * v[k]
+        pavg[k + 1] = 0.5 * pavg[k] + 0.5 * 2.0 * other[k]
+    x1 = np.r_[0.0, np.cumsum(v[:-1] * ts)]  # Eq. A.1: v = (dx1 - dx2) / (2 Ts)
+    record = Record(
+        u=np.column_stack([v, other]),
+        y=np.column_stack([dP, pavg]),
+        Ts=ts,
+        x=np.column_stack([x1, -x1]),
+    )
+    siso = siso_velocity_model(record, order=1)
+    assert siso.model.dc_gain()[0, 0] == pytest.approx(0.5, rel=0.01)
+    assert np.abs(siso.model.poles()) == pytest.approx([0.9], abs=0.01)
+    k = int(np.ceil(np.log(0.02) / np.log(0.9)))  # 1 - 0.9^k within 2 % from k = 38
+    assert siso.settling_time_s == pytest.approx(k * ts, abs=1.5 * ts)
+    assert siso.fit_percent > 99
