@@ -33,7 +33,9 @@ figure_diameter_overlay.py use them and the two analysis functions (``vasotracke
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -737,6 +739,33 @@ def bench_distractors(n_seeds: int, n_frames: int = 16) -> pd.DataFrame:
     return pd.DataFrame(rows).T
 
 
+def bench_against(reference: Path, n_frames: int, repeats: int = 5) -> pd.DataFrame:
+    """Frames per CPU second of ``track_frames`` of this tracker and of the module file
+    ``reference`` (an earlier diameter.py, e.g. from ``git show REV:processing/diameter.py``),
+    run alternately (so that both see the same load), best of ``repeats``: on the benchmark's
+    default frames (both axes) and on a defocused distractor scene."""
+    spec = importlib.util.spec_from_file_location("reference_diameter", reference)
+    before = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = before  # its dataclasses look their module up
+    spec.loader.exec_module(before)
+    frames, *_ = sequence(n_frames, CameraConfig())
+    stacks = {
+        "default, horizontal": (frames, "auto"),
+        "default, vertical": (np.ascontiguousarray(frames.mT), "auto"),
+        "defocus seed 3, 48 frames": (scenes.render("defocus", 3, 48).frames, "horizontal"),
+    }
+    best: dict[tuple[str, str], float] = {}
+    for _ in range(repeats):
+        for version, track in (("before", before.track_frames), ("now", track_frames)):
+            for name, (stack, axis) in stacks.items():
+                start = time.process_time()  # finer than os.times; no child processes
+                track(stack, axis=axis)
+                rate = len(stack) / (time.process_time() - start)
+                best[name, version] = max(best.get((name, version), 0.0), rate)
+    rows = {name: {v: best[name, v] for v in ("before", "now")} for name in stacks}
+    return pd.DataFrame(rows).T
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="frames per speed test")
@@ -744,10 +773,18 @@ def main() -> None:
     parser.add_argument(
         "--only-distractors", action="store_true", help="print table 6 (and 1) only"
     )
+    parser.add_argument(
+        "--against",
+        type=Path,
+        help="an earlier diameter.py: print only the CPU rates of both, run alternately",
+    )
     args = parser.parse_args()
     pd.set_option("display.width", 200)
     pd.set_option("display.max_columns", None)
     pd.set_option("display.float_format", lambda v: f"{v:.3f}")
+    if args.against is not None:
+        print("Frames per CPU second, before / now\n", bench_against(args.against, args.frames))
+        return
     print("1. Speed (2-core machine)\n", bench_speed(args.frames), "\n", sep="")
     if args.only_distractors:
         print("6. Distractor family, fresh seeds\n", bench_distractors(args.seeds), sep="")

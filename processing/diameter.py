@@ -30,7 +30,10 @@ Method (docs/diameter.md describes it in full, with figures and measured accurac
    contrast by more than ``min_edge_balance`` allows are dropped (a wall out of view). Under
    blur the inner edge's lobe pulls the outer peak outwards; that shift is computed from the
    two edges' heights, their distance and the blur (from the outer lobes) and removed
-   (:func:`_deblend_outer`).
+   (:func:`_deblend`). In a stack whose walls are less than ``_FIT_BLUR_RATIO`` widths of
+   the image's blur thick (defocus), each frame's wall profile, averaged over the lines, is
+   fitted with a wall of unknown edges, levels and linear shading convolved with a Gaussian
+   (:func:`_fitted_walls`), which places both edges of that wall.
 4. Inner edges. None on a line whose lumen is closed (``closed_lumen_fraction``). Walking
    out from each line's centre, the first sample darker than the
    lumen (median grey of the central quarter on that side) by ``inner_level_fraction`` of the
@@ -80,6 +83,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import pandas as pd
+from scipy.special import ndtr
 from tqdm.auto import tqdm
 
 from elps import video
@@ -743,7 +747,8 @@ def _deblend(
     peaks' heights. With ``both`` (a wall thinner than the blur: the two peaks repel each
     other) the inner edge is freed as well, the two offsets and w found together in a few
     rounds; otherwise only the outer edge moves (w is then the peaks' distance). Lines not
-    ``usable`` are left alone. Returns (outer, inner).
+    ``usable`` are left alone. Returns (outer, inner, the total blur's variance per frame
+    (n,), at least ``sigma_px`` squared).
     """
     width = strength.shape[-1]
     take = lambda a, i: sign * np.take_along_axis(a, i[..., None], axis=-1)[..., 0]  # noqa: E731
@@ -783,7 +788,11 @@ def _deblend(
             & (np.abs(delta) < limit)
             & (np.abs(delta_in) < limit)
         )
-    return np.where(ok, outer_u - delta, outer_u), np.where(ok, inner_u + delta_in, inner_u)
+    return (
+        np.where(ok, outer_u - delta, outer_u),
+        np.where(ok, inner_u + delta_in, inner_u),
+        var[:, 0],
+    )
 
 
 def _peak_offset(c: np.ndarray, c_other: np.ndarray, w: np.ndarray, var: np.ndarray):
@@ -798,6 +807,210 @@ def _peak_offset(c: np.ndarray, c_other: np.ndarray, w: np.ndarray, var: np.ndar
         dh = c * e0 * (1 - delta**2 / var) - c_other * e1 * (1 - (delta - w) ** 2 / var)
         delta = delta - h / dh
     return delta
+
+
+_FIT_REACH_PX = 12
+"""Samples outside a wall's outer edge and inside its inner edge that the wall model is
+fitted to (step 3): the background and lumen levels, past the widest blur's lobes."""
+
+_FIT_BLUR_FRAMES = 16
+"""Frames (at most about) per stack and wall whose fits with a free blur give its median."""
+
+_FIT_STARTS = (0.6, 0.8, 1.0)
+"""Starting wall thicknesses of the model fit, fractions of the measured one: the measured
+wall is too thick under blur (the two edges' lobes repel), and from the measured thickness
+the fit can settle in a wrong minimum."""
+
+
+def _wall_basis(t: np.ndarray, a: np.ndarray, c: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(B, T, 4) basis of the blurred wall model at ``t`` (T,): 1, a step at ``a``, a ramp
+    from ``a`` to ``c`` and a step at ``c`` (B,), each convolved with a Gaussian ``sigma``
+    (B,). Any wall whose grey varies linearly from its outer to its inner edge, between a
+    flat background and a flat lumen, is a linear combination of these."""
+    s = sigma[:, None]
+    ua, uc = t - a[:, None], t - c[:, None]
+    pa, pc = ndtr(ua / s), ndtr(uc / s)
+    norm = s / np.sqrt(2 * np.pi)  # sigma^2 times the Gaussian's peak density
+    ramp = ua * (pa - pc) + norm * (np.exp(-0.5 * (ua / s) ** 2) - np.exp(-0.5 * (uc / s) ** 2))
+    return np.stack([np.ones_like(pa), pa, ramp, pc], axis=-1)
+
+
+def _wall_residual(params: np.ndarray, t: np.ndarray, y: np.ndarray, weight: np.ndarray):
+    """Weighted residual (B, T + 3) of the best linear combination of :func:`_wall_basis` at
+    the nonlinear ``params`` (B, 3: outer edge, inner edge, blur) against ``y`` (B, T), and
+    three penalties that keep the wall physical: darker than the background at its outer
+    edge, darker than the lumen at its inner edge, and not darkening towards the lumen."""
+    basis = _wall_basis(t, params[:, 0], params[:, 1], params[:, 2]) * weight[..., None]
+    target = y * weight
+    transposed = basis.transpose(0, 2, 1)
+    normal = transposed @ basis + 1e-9 * np.eye(4)
+    coef = np.linalg.solve(normal, transposed @ target[..., None])[..., 0]
+    fitted = (basis @ coef[..., None])[..., 0] - target
+    scale = np.sqrt(weight.sum(axis=1, keepdims=True))
+    thick = (params[:, 1] - params[:, 0])[:, None]
+    penalty = np.concatenate(
+        [
+            np.maximum(coef[:, 1:2], 0),  # wall above the background at its outer edge
+            np.maximum(-coef[:, 2:3] * thick, 0),  # wall darkening towards the lumen
+            np.maximum(-coef[:, 3:4], 0),  # lumen below the wall at its inner edge
+        ],
+        axis=1,
+    )
+    return np.concatenate([fitted, scale * penalty], axis=1)
+
+
+def _fit_wall(
+    t: np.ndarray,
+    y: np.ndarray,
+    weight: np.ndarray,
+    thickness: np.ndarray,
+    sigma: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Outer and inner edge (B,) of a blurred wall fitted to profiles ``y`` (B, T) at ``t``
+    (T,), in the wall's inward coordinate, ``weight`` (B, T) 0 or 1, measured thickness
+    ``thickness`` (B,): the model of :func:`_wall_basis` (edges and blur by Levenberg-Marquardt
+    from each of :data:`_FIT_STARTS`, the levels and the ramp by linear least squares); the
+    best of the starts. NaN where no fit converged."""
+    n = y.shape[0]
+    starts = np.concatenate(
+        [np.stack([np.zeros(n), f * thickness, np.full(n, 1.5)], axis=1) for f in _FIT_STARTS]
+    )
+    k = len(_FIT_STARTS)
+    t_b, y_b, w_b = t, np.tile(y, (k, 1)), np.tile(weight, (k, 1))
+    thick_b = np.tile(thickness, k)
+    lower = np.tile([-_FIT_REACH_PX / 2, 0.5, 0.3], (k * n, 1))
+    upper = np.tile([_FIT_REACH_PX / 2, np.inf, _FIT_REACH_PX / 3], (k * n, 1))
+    # Blur pushes a wall's two measured edges apart, never together: the inner edge lies no
+    # deeper than measured (a shaded wall's inner step is otherwise ill-determined: the ramp
+    # takes it over).
+    upper[:, 1] = thick_b
+    if sigma is not None:
+        lower[:, 2] = upper[:, 2] = starts[:, 2] = np.tile(sigma, k)
+    params = starts
+    residual = _wall_residual(params, t_b, y_b, w_b)
+    cost = (residual**2).sum(axis=1)
+    damping = np.full(params.shape[0], 1.0)
+    step_px = 1e-3
+    for _ in range(15):
+        jac = np.stack(
+            [
+                (_wall_residual(params + step_px * np.eye(3)[j], t_b, y_b, w_b) - residual)
+                / step_px
+                for j in range(3)
+            ],
+            axis=-1,
+        )
+        jtj = jac.transpose(0, 2, 1) @ jac
+        grad = (jac.transpose(0, 2, 1) @ residual[..., None])[..., 0]
+        lm = jtj + damping[:, None, None] * (
+            np.eye(3) * np.diagonal(jtj, axis1=1, axis2=2)[:, None]
+        )
+        delta = np.linalg.solve(lm + 1e-12 * np.eye(3), -grad[..., None])[..., 0]
+        trial = np.clip(params + np.clip(delta, -1.0, 1.0), lower, upper)
+        # ... and not less than half as deep (a step and a ramp then mimic one blurred step).
+        trial[:, 1] = np.maximum(trial[:, 1], trial[:, 0] + 0.5 * thick_b)
+        trial_residual = _wall_residual(trial, t_b, y_b, w_b)
+        trial_cost = (trial_residual**2).sum(axis=1)
+        better = trial_cost < cost
+        params = np.where(better[:, None], trial, params)
+        residual = np.where(better[:, None], trial_residual, residual)
+        cost = np.where(better, trial_cost, cost)
+        damping = np.where(better, damping / 3, damping * 4)
+    best = np.argmin(cost.reshape(k, n), axis=0)
+    chosen = params.reshape(k, n, 3)[best, np.arange(n)]
+    ok = np.isfinite(chosen).all(axis=1)
+    return np.where(ok, chosen[:, 0], np.nan), np.where(ok, chosen[:, 1], np.nan), chosen[:, 2]
+
+
+def _wall_profiles(
+    full: np.ndarray, outer_u: np.ndarray, inner_u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame, one wall's profile averaged over the lines (median), aligned on each line's
+    outer edge: ``full`` (n, L, X) profiles in the wall's inward coordinate, ``outer_u`` and
+    ``inner_u`` (n, L) its edges. Returns (t (T,), profile (n, T), weight (n, T), median
+    thickness (n,)); the weight is 0 past _FIT_REACH_PX inside the inner edge."""
+    n, n_lines, width = full.shape
+    with np.errstate(invalid="ignore"):
+        thick = inner_u - outer_u
+        valid = np.isfinite(thick) & (thick > 0)
+    thickness = _nanmedian_rows(np.where(valid, thick, np.nan))
+    top = np.nanmax(thickness) if np.isfinite(thickness).any() else 0.0
+    t = np.arange(-_FIT_REACH_PX, np.ceil(top) + _FIT_REACH_PX + 1, dtype=np.float64)
+    x = np.nan_to_num(outer_u)[..., None] + t
+    i0 = np.clip(np.floor(x), 0, width - 2).astype(np.intp)
+    frac = np.clip(x - i0, 0, 1)
+    values = (1 - frac) * np.take_along_axis(full, i0, -1) + frac * np.take_along_axis(
+        full, i0 + 1, -1
+    )
+    values = np.where(valid[..., None], values, np.nan)
+    profile = _nanmedian_rows(values.transpose(0, 2, 1).reshape(-1, n_lines)).reshape(n, -1)
+    with np.errstate(invalid="ignore"):
+        weight = (t <= (thickness + _FIT_REACH_PX)[:, None]) & np.isfinite(profile)
+    return t, np.nan_to_num(profile), weight.astype(np.float64), thickness
+
+
+_FIT_BLUR_RATIO = 4.0
+"""A stack's walls are fitted as blurred walls (step 3) where their measured thickness is
+under this many widths of the image's blur (median over its frames, lines and walls)."""
+
+
+def _blurred_walls(
+    outer_u: list[np.ndarray],
+    inner_u: list[np.ndarray],
+    blur_var: list[np.ndarray],
+    s: TrackerSettings,
+) -> bool:
+    """Whether a stack's walls are within reach of the image's blur: their measured thickness
+    (inner edge ``inner_u`` less outer edge ``outer_u``, per wall (n, L)) under
+    :data:`_FIT_BLUR_RATIO` times the image's blur (from the outer lobes' total blur,
+    ``blur_var`` per wall (n,), less the derivative's ``edge_sigma_px``), median over the
+    stack; thin walls (under ``thin_wall_px``) have their own step."""
+    thick = np.concatenate([i - u for u, i in zip(outer_u, inner_u, strict=True)], axis=1)
+    image_blur = [np.sqrt(np.maximum(v - s.edge_sigma_px**2, 1e-6)) for v in blur_var]
+    ratio = thick / np.repeat(np.stack(image_blur, axis=1), outer_u[0].shape[1], axis=1)
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(ratio) & (thick > 0)
+    if not finite.any():
+        return False
+    return bool(
+        np.median(ratio[finite]) < _FIT_BLUR_RATIO and np.median(thick[finite]) >= s.thin_wall_px
+    )
+
+
+def _fitted_walls(
+    sides: list[np.ndarray], outer_u: list[np.ndarray], inner_u: list[np.ndarray]
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Both walls' edges (n, L) moved to those of the blurred-wall model (:func:`_fit_wall`)
+    fitted to each frame's profile of each wall averaged over the lines
+    (:func:`_wall_profiles`): the outer edge by the fit's offset, the inner edge to the fitted
+    thickness from the measured outer edge (a frame's wall has one thickness along the
+    scanned length). ``sides`` (n, L, X) are the profiles in each wall's inward coordinate,
+    ``outer_u``, ``inner_u`` its edges there. The blur is fitted per frame and wall, then
+    fixed to the median over the stack and both walls, and the edges fitted again (one focus
+    over a few frames; a free blur trades against the edges). Frames without a fit keep their
+    edges."""
+    fits = [_wall_profiles(*wall) for wall in zip(sides, outer_u, inner_u, strict=True)]
+    has = [np.isfinite(thickness) for *_, thickness in fits]
+    if not any(h.any() for h in has):
+        return outer_u, inner_u
+    # The blur from a few frames: it is one focus, and its median needs no more.
+    few = [np.flatnonzero(h)[:: max(1, int(h.sum()) // _FIT_BLUR_FRAMES)] for h in has]
+    blur = [
+        _fit_wall(t, profile[f], weight[f], thickness[f])[2]
+        for (t, profile, weight, thickness), f in zip(fits, few, strict=True)
+    ]
+    common = float(np.nanmedian(np.concatenate(blur)))
+    moved_outer, moved_inner = [], []
+    for (t, profile, weight, thickness), h, outer, inner in zip(
+        fits, has, outer_u, inner_u, strict=True
+    ):
+        fixed = np.full(int(h.sum()), common)
+        shift_out, shift_in = np.full(h.size, np.nan), np.full(h.size, np.nan)
+        shift_out[h], shift_in[h], _ = _fit_wall(t, profile[h], weight[h], thickness[h], fixed)
+        ok = np.isfinite(shift_out)[:, None]
+        moved_outer.append(np.where(ok, outer + shift_out[:, None], outer))
+        moved_inner.append(np.where(ok & np.isfinite(inner), outer + shift_in[:, None], inner))
+    return moved_outer, moved_inner
 
 
 _INNER_CANDIDATES = 8
@@ -1156,7 +1369,7 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
     # towards the lumen before the step, which the two-step model does not hold).
     thin_any = any(t.any() for t in thins)
     fine = _gaussian(profiles, s.min_inner_sigma_px, order=1) if thin_any else None
-    edges_u = []
+    edges_u, blur_var = [], []
     for k, (u, i, c, off) in enumerate(
         ((u_low, inner_u[0], crosses[0], a0), (u_high, inner_u[1], crosses[1], width - b1))
     ):
@@ -1164,13 +1377,26 @@ def _measure(frames: np.ndarray, geometry: ScanGeometry, s: TrackerSettings) -> 
         with np.errstate(invalid="ignore"):
             thick = (c >= 0) & (c - u >= s.thin_wall_px)
         full = grad if k == 0 else np.flip(grad, -1)
-        u, _ = _deblend(full, sign, u + off, i + off, s.edge_sigma_px, thick)
+        u, _, var = _deblend(full, sign, u + off, i + off, s.edge_sigma_px, thick)
+        blur_var.append(var)
         if fine is not None and thins[k].any():
             full = fine if k == 0 else np.flip(fine, -1)
-            thin_u, thin_i = _deblend(full, sign, u, i + off, s.min_inner_sigma_px, thins[k], True)
+            thin_u, thin_i, _ = _deblend(
+                full, sign, u, i + off, s.min_inner_sigma_px, thins[k], True
+            )
             u, i = thin_u, np.where(thins[k], thin_i - off, i)
-        edges_u.append(u - off)
+        edges_u.append(u)
         inner_u[k] = i
+    # Under defocus a wall of a few blur widths is shaded, not flat, and both edges come out
+    # too far apart (outer 1-2 px too wide, inner 1-2 px too narrow): there the walls are the
+    # model of a wall convolved with the blur, fitted to each frame's averaged profile.
+    offsets = (a0, width - b1)
+    inner_full = [i + off for i, off in zip(inner_u, offsets, strict=True)]
+    if _blurred_walls(edges_u, inner_full, blur_var, s):
+        sides = [profiles, np.flip(profiles, -1)]
+        edges_u, inner_full = _fitted_walls(sides, edges_u, inner_full)
+        inner_u = [i - off for i, off in zip(inner_full, offsets, strict=True)]
+    edges_u = [u - off for u, off in zip(edges_u, offsets, strict=True)]
     u_low, u_high = edges_u
     inner_low = a0 + inner_u[0]
     inner_high = b1 - 1 - inner_u[1]

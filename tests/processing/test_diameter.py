@@ -444,20 +444,24 @@ def test_track_video_camera_folder_matches_in_memory(tmp_path, codec, workers):
     pd.testing.assert_frame_equal(from_video, in_memory)
 
 
-def test_track_video_stops_at_a_frame_that_does_not_decode_with_any_workers(tmp_path, monkeypatch):
-    # frame 7 (in the second segment) does not decode: the video reader stops there, and
-    # the parallel tracking drops the later segments too, so both give frames 0-6
+def _cut_frame_short(segment: Path, k: int, n_bytes: int = 1000) -> None:
+    """Make frame ``k`` of an AVI segment undecodable: its chunk (header and index entry)
+    says ``n_bytes``, too few for a raw frame (FFmpeg: 'Invalid buffer size')."""
+    data = bytearray(segment.read_bytes())
+    movi, idx1 = data.index(b"movi"), data.index(b"idx1")
+    entry = idx1 + 8 + 16 * k  # (tag, flags, offset from movi, size)
+    offset = int.from_bytes(data[entry + 8 : entry + 12], "little")
+    for at in (movi + offset + 4, entry + 12):
+        data[at : at + 4] = n_bytes.to_bytes(4, "little")
+    segment.write_bytes(bytes(data))
+
+
+def test_track_video_stops_at_a_frame_that_does_not_decode_with_any_workers(tmp_path):
+    # frame 7 (the third of the second segment) does not decode: the video reader stops
+    # there, and the parallel tracking drops the later segments too, so both give frames 0-6
     frames = _small_frames()
     camera = _camera_folder(tmp_path / "camera", frames)
-    decode = diameter.video._read
-
-    def failing(segments, start, stop, *args):
-        for index, frame in decode(segments, start, stop, *args):
-            if index == 7:
-                return
-            yield index, frame
-
-    monkeypatch.setattr(diameter.video, "_read", failing)
+    _cut_frame_short(camera / "video_0001.avi", 2)
     expected = track_frames(frames[:7])
     for workers in (1, 2):
         pd.testing.assert_frame_equal(track_video(camera, workers=workers), expected)
@@ -609,6 +613,44 @@ def test_thin_wall_inner_edge_found_along_the_axis():
     with np.errstate(invalid="ignore"):
         assert np.mean(np.abs(outer) <= 1.0) >= 0.85
         assert np.mean(np.abs(inner) <= 1.0) >= 0.75
+
+
+DEFOCUS_SEEDS = (3, 5, 24, 28)
+"""Defocus scenes whose walls (5-12 px) are only 2-3 widths of the blur (PSF 2.9-3.9 px)."""
+
+
+@pytest.mark.parametrize("seed", DEFOCUS_SEEDS)
+def test_walls_a_few_blur_widths_thick_are_fitted_as_blurred_walls(seed):
+    # The two edges' lobes of the derivative repel each other: before the fit of the blurred
+    # wall model (step 3) these read 0.8-1.9 px RMS too wide (worst 1.3-2.3 px) and the inner
+    # diameter 0.9-2.1 px too narrow; a flat wall between two steps does not hold a shaded
+    # wall.
+    scene = scenes.render("defocus", seed, n_frames=12)
+    errors = scenes.errors(scene, track_frames(scene.frames, axis=scene.axis))
+    assert errors["outer_rms_px"] <= 0.5 and errors["outer_worst_px"] <= 1.0, errors
+    assert errors["inner_coverage"] == 1.0 and errors["inner_rms_px"] <= 1.5, errors
+
+
+def _shaded_wall_frame(blur_px: float, rng) -> np.ndarray:
+    """A 640 x 480 frame of a horizontal vessel: walls 6 px thick from y = 180 and to y =
+    300, transmission 0.5 at their outer edge rising linearly to 0.65 at the inner one, lumen
+    0.92; blurred by ``blur_px``, 200 grey levels, noise 1."""
+    y = np.arange(480, dtype=np.float64)[:, None] + 0.5
+    depth = np.minimum(y - 180, 300 - y)  # from the nearer outer edge, inwards
+    wall = 0.5 + 0.15 * np.clip(depth / 6, 0, 1)
+    image = np.where(depth < 0, 1.0, np.where(depth < 6, wall, 0.92)) * np.ones((1, 640))
+    image = cv2.GaussianBlur(image.astype(np.float32), (0, 0), blur_px) * 200
+    return np.clip(np.round(image + rng.normal(0, 1, image.shape)), 0, 255).astype(np.uint8)
+
+
+def test_a_shaded_wall_under_heavy_blur_keeps_its_edges():
+    # Walls of 6 px under a PSF of 3 px: the derivative's peaks stand 0.7 px outside the
+    # outer edges and 1 px inside the inner ones; the fitted model puts them back.
+    rng = np.random.default_rng(3)
+    frames = np.stack([_shaded_wall_frame(3.0, rng) for _ in range(4)])
+    table = track_frames(frames, axis="horizontal")
+    np.testing.assert_allclose(table["outer_diameter"], 120.0, atol=0.3)
+    np.testing.assert_allclose(table["inner_diameter"], 108.0, atol=0.6)
 
 
 PARALLEL_SEEDS = tuple(range(2, 10))
