@@ -27,7 +27,7 @@ from elps import video
 from elps.errors import InputError
 from elps.live import LIVE_FILE, LiveSubscriber, read_live_file
 from elps.metrics.contractions import find_contractions, summarize
-from elps.monitor.state import TRACE_COLUMNS, LiveState
+from elps.monitor.state import TRACE_COLUMNS, LiveState, marks_of
 from elps.monitor.tracking import track_image
 from elps.rundir import read_metadata
 from elps.runs import open_run
@@ -268,6 +268,7 @@ class ReviewSource:
                 "diameter": self.diameter,
                 "contractions": self.contractions,
                 "events": self.events,
+                "marks": marks_of(self.events),
                 "status": {"status": self.metadata.get("status"), "reason": ds.attrs["reason"]},
                 "duration_s": float(t[-1]) if t.size else 0.0,
                 "frames": 0 if self.frame_times_s is None else int(self.frame_times_s.size),

@@ -9,7 +9,9 @@ frames, events, status) and keeps, in bounded memory whatever the run's length:
 - the latest camera frame with its walls (:mod:`elps.monitor.tracking`), and the diameter
   trace of the last :data:`DIAMETER_KEPT_S`, on which contractions are detected
   (:func:`elps.metrics.contractions.find_contractions`) every :data:`CONTRACTIONS_EVERY_S`;
-- the events, the warnings, the stage and the run's status.
+- the events, the warnings, the stage and the run's status;
+- the operator's marks (events of kind "mark"), numbered in time order as the report
+  numbers them, for the page to draw on its traces (:func:`marks_of`).
 
 Each call of :meth:`LiveState.ingest` returns the *update* (a JSON-ready dict) that brings a
 page up to date with those messages; :meth:`LiveState.snapshot` is what a page gets when it
@@ -62,6 +64,13 @@ MAX_EVENTS = 2000
 TRACE_COLUMNS = ("dP", "dP_ref", "Pavg", "Pavg_ref", "p1", "p2", "x1", "x2", "valve", "stage")
 """Control columns the page plots (``t_host_s`` is the time axis, ``t``)."""
 
+MAX_MARKS = 1000
+"""Marks kept for a page that connects late; kept apart from the events, which a flood of
+missed deadlines could push them out of."""
+
+MARK_LABEL_CHARS = 40
+"""A mark's note as the traces label it, at most (the events table shows it whole)."""
+
 WARNING_KINDS = ("interlock", "fault", "camera", "warning")
 """Event kinds the page lists as warnings as they arise."""
 
@@ -90,6 +99,24 @@ def _rows(rows: Iterable[Mapping[str, Any]]) -> dict[str, list[float | None]]:
     for c in TRACE_COLUMNS:
         out[c] = [_number(r.get(c)) for r in rows]
     return out
+
+
+def marks_of(events: Iterable[Mapping[str, Any]], first: int = 1) -> list[dict[str, Any]]:
+    """The operator's marks among ``events`` (kind "mark" with a finite ``t_host_s``), in
+    time order, numbered from ``first`` as the report's marks table numbers them: ``n``,
+    ``t`` (host time, s) and ``label`` (the note, or an imported mark's message, cut to
+    :data:`MARK_LABEL_CHARS`)."""
+    found = [
+        (t, str(e.get("note", e.get("message", ""))))
+        for e in events
+        if e.get("kind") == "mark" and (t := _number(e.get("t_host_s"))) is not None
+    ]
+    found.sort(key=lambda m: m[0])
+    return [
+        {"n": n, "t": t, "label": note if len(note) <= MARK_LABEL_CHARS
+         else note[: MARK_LABEL_CHARS - 1] + "…"}
+        for n, (t, note) in enumerate(found, first)
+    ]  # fmt: skip
 
 
 class LiveState:
@@ -125,6 +152,8 @@ class LiveState:
         self._frame: dict[str, Any] | None = None
         self._events: deque[dict[str, Any]] = deque(maxlen=MAX_EVENTS)
         self._warnings: deque[dict[str, Any]] = deque(maxlen=MAX_EVENTS)
+        self._marks: deque[dict[str, Any]] = deque(maxlen=MAX_MARKS)
+        self._marks_seen = 0
         self._contractions: dict[str, Any] = {"t_min": [], "d_min": [], "summary": {}}
         self._next_contractions_t = -math.inf
         self._low_since: float | None = None
@@ -149,6 +178,7 @@ class LiveState:
         diameter: list[tuple[float, float, float, float]] = []
         events: list[dict[str, Any]] = []
         warnings: list[dict[str, Any]] = []
+        marks: list[dict[str, Any]] = []
         frame = None
         status = None
         latest_wall_s = None
@@ -161,7 +191,7 @@ class LiveState:
                 elif kind == "frame":
                     frame = self._frame_message(message, diameter, warnings) or frame
                 elif kind == "event":
-                    self._event(message, events, warnings)
+                    self._event(message, events, warnings, marks)
                 elif kind == "status":
                     self._status = {
                         "status": str(message.get("status")),
@@ -179,6 +209,7 @@ class LiveState:
                 "frame": frame,
                 "events": events,
                 "warnings": warnings,
+                "marks": marks,
                 "contractions": contractions,
                 "stage": self._stage,
                 "status": status,
@@ -292,12 +323,17 @@ class LiveState:
         warnings.append(record)
         self._warnings.append(record)
 
-    def _event(self, message: Mapping[str, Any], events: list, warnings: list) -> None:
+    def _event(self, message: Mapping[str, Any], events: list, warnings: list, marks: list) -> None:
         record = {k: v for k, v in message.items() if k != "type"}
         events.append(record)
         self._events.append(record)
         kind = str(record.get("kind"))
-        if kind == "deadline":
+        if kind == "mark":  # the loop writes events in time order: numbered as they come
+            for mark in marks_of([record], self._marks_seen + 1):
+                self._marks_seen += 1
+                marks.append(mark)
+                self._marks.append(mark)
+        elif kind == "deadline":
             self._deadline(record, warnings)
         elif kind in WARNING_KINDS or (kind == "operator" and record.get("refused")):
             text = str(record.get("message", ""))
@@ -380,6 +416,7 @@ class LiveState:
                 "frame": self._frame,
                 "events": list(self._events),
                 "warnings": list(self._warnings),
+                "marks": list(self._marks),
                 "contractions": self._contractions,
                 "stage": self._stage,
                 "status": self._status,

@@ -3,6 +3,7 @@ what it serves, to whom, and which actions it forwards (docs/monitor.md, "Securi
 
 from __future__ import annotations
 
+import json
 import re
 import time
 
@@ -219,6 +220,9 @@ def finished_run(tmp_path_factory):
 
     protocol.write_text(yaml.safe_dump(small_protocol(camera=True)))
     acquire(protocol, out, progress=False)
+    with (out / "events.jsonl").open("a") as events:  # as the loop writes a page's mark
+        mark = {"t_host_s": 1.25, "tick": 200, "kind": "mark", "message": "drug", "note": "drug"}
+        events.write(json.dumps(mark) + "\n")
     return out
 
 
@@ -231,6 +235,7 @@ def test_review_serves_the_whole_run_and_the_frame_at_a_time_with_its_walls(fini
         assert snapshot["duration_s"] == pytest.approx(3.0, abs=0.05)
         assert len(snapshot["history"]["t"]) > 100
         assert any(e["kind"] == "safe_state" for e in snapshot["events"])
+        assert snapshot["marks"] == [{"n": 1, "t": 1.25, "label": "drug"}]  # drawn on the traces
         found = client.get("/api/frame", params={"t": 1.5})
         assert found.status_code == 200
         shown = found.json()

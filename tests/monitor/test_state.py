@@ -1,6 +1,6 @@
 """What the page is sent of a running acquisition (elps.monitor.state.LiveState): bounded
 whatever the run's length, the stage's time left as the loop lived it, warnings as they
-arise, contractions detected on the diameter the monitor tracks itself."""
+arise, contractions detected on the diameter the monitor tracks itself, the operator's marks."""
 
 from __future__ import annotations
 
@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from fakes import frame, live_metadata, tick
 
-from elps.monitor.state import DISPLAY_RATE_HZ, HISTORY_POINTS, RECENT_S, LiveState
+from elps.monitor.state import (
+    DISPLAY_RATE_HZ,
+    HISTORY_POINTS,
+    MARK_LABEL_CHARS,
+    RECENT_S,
+    LiveState,
+    marks_of,
+)
 
 
 def _ticks(t0: float, t1: float, rate_hz: float = 160.0, **values) -> list[dict]:
@@ -123,3 +130,37 @@ def test_a_syringe_nearing_the_stroke_limit_raises_one_warning():
     warnings = state.ingest(travel)["warnings"]
     assert len(warnings) == 1
     assert warnings[0]["message"].startswith("syringe 1 is 4.5 mm from the stroke limit")
+
+
+def test_marks_are_sent_numbered_in_time_order_and_kept_for_a_late_page():
+    """The page draws the operator's marks on its traces: each comes with its number (the
+    report's marks table numbers them the same way), its time and its note, cut for a label;
+    a page that connects later gets them all, even after a flood of other events."""
+    state = LiveState(live_metadata())
+    note = "papaverine 10 µM added to the bath, superfusate changed to calcium-free"
+    mark = {"type": "event", "tick": 0, "kind": "mark", "client": "http 127.0.0.1:5"}
+    first = state.ingest([{**mark, "t_host_s": 2.0, "message": "drug", "note": "drug"}])
+    assert first["marks"] == [{"n": 1, "t": 2.0, "label": "drug"}]
+    second = state.ingest([{**mark, "t_host_s": 5.5, "message": note, "note": note}])
+    (label,) = [m["label"] for m in second["marks"]]
+    assert second["marks"][0]["n"] == 2 and second["marks"][0]["t"] == 5.5
+    assert note.startswith(label[:-1]) and label.endswith("…") and len(label) == MARK_LABEL_CHARS
+    deadlines = [
+        {"type": "event", "t_host_s": 6.0 + k / 160, "tick": k, "kind": "deadline", "message": ""}
+        for k in range(3000)
+    ]
+    assert state.ingest(deadlines)["marks"] == []
+    assert [m["n"] for m in state.snapshot()["marks"]] == [1, 2]
+
+
+def test_marks_of_a_finished_run_are_in_time_order_with_the_reports_numbers():
+    events = [
+        {"t_host_s": 9.0, "kind": "mark", "message": "washout", "note": "washout"},
+        {"t_host_s": 1.0, "kind": "operator", "message": "hold"},
+        {"t_host_s": 3.0, "kind": "mark", "message": "imported mark"},  # no note: the message
+        {"t_host_s": None, "kind": "mark", "message": "no time"},
+    ]
+    assert marks_of(events) == [
+        {"n": 1, "t": 3.0, "label": "imported mark"},
+        {"n": 2, "t": 9.0, "label": "washout"},
+    ]
