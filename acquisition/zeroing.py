@@ -186,9 +186,16 @@ class ZeroingBackend(ForwardingBackend):
 
     def open(self) -> RigReading:
         """Open the inner backend; zero the sensors if asked; the corrected reading at tick 0."""
-        reading = self.inner.open()
-        if self.measure is not None:
-            reading = self._zero(reading)
+        if self.measure is None:
+            return self._corrected(self.inner.open())
+        # the simulated rig models the operator's set-up, both sides open to the level, for
+        # the zeroing's readings (``SimBackend.open_sides_to``); on hardware it is done by hand
+        open_sides_to = getattr(self.inner, "open_sides_to", lambda level_cmH2O: None)
+        open_sides_to(self.measure.level_cmH2O)
+        try:
+            reading = self._zero(self.inner.open())
+        finally:
+            open_sides_to(None)
         return self._corrected(reading)
 
     def _zero(self, reading: RigReading) -> RigReading:

@@ -13,7 +13,9 @@ from step tests of the model (``pi_tuning``). Each cell: RMS of the true dP and 
 their references after the first second, and their mean over the last 4 s of the constant
 stage (the bias), cmH2O; the largest drive voltage of all runs is printed. A sensor offset
 is not seen by any feedback law (each drives the measured value to the reference), so in
-those columns the true error of an exact regulator is the offset.
+those columns the true error of an exact regulator is the offset; the last rows (``ZEROED``)
+are the same rigs with the protocol's zeroing step on, the remedy on a rig, and print the
+offsets it measured.
 
 ``acceptance``: the shipped protocols fig4, fig5, fig7 and validation (the error statistics of
 ``bench_tracking.tracking_errors``: RMS with and without valve transients, spike peak and
@@ -40,6 +42,7 @@ import elps  # noqa: E402
 from elps.acquisition import session  # noqa: E402
 from elps.acquisition.control.kinds import build_controller  # noqa: E402
 from elps.acquisition.control.model import load_model, reference_model_path  # noqa: E402
+from elps.rundir import read_metadata  # noqa: E402
 
 SHORT_STAGES = [
     {"name": "constant", "duration_s": 8, "dP": 1, "Pavg": 3},
@@ -65,6 +68,10 @@ MISMATCHES = {
     "offsets +0.2/-0.2": ({"sensor_offset_cmH2O": [0.2, -0.2]}, 0),
     "+1 tick delay": ({}, 1),
 }
+#: The sensor-offset rigs again, with the protocol's zeroing step before the run
+#: (``zeroing.enabled``: 2 s at 0 V with both sides open to 0 cmH2O; docs/protocols.md,
+#: "Sensor zeroing"), the remedy on a rig for what no feedback law sees.
+ZEROED = ("offsets +0.2/+0.2", "offsets +0.2/-0.2")
 #: SIMC closed-loop time constant and the loop's effective dead time (moving average of 7
 #: samples, one tick, servo), s.
 PI_TAU_C_S = 0.15
@@ -152,23 +159,41 @@ U_MAX_V = [0.0]
 
 
 def errors(run_dir: Path) -> tuple[list[float], list[float]]:
-    """RMS of the true dP, Pavg minus their references after 1 s, and their mean (the bias)
-    over the last 4 s of the first (constant) stage, cmH2O."""
+    """RMS of the true dP, Pavg minus their references after the first second of control, and
+    their mean (the bias) over the last 4 s of the first (constant) stage, cmH2O."""
     ds = elps.open_run(run_dir)
     U_MAX_V[0] = max(U_MAX_V[0], float(np.abs(ds.u1).max()), float(np.abs(ds.u2).max()))
     err = [(ds[f"true_{y}"] - ds[f"{y}_ref"]).values for y in YS]
-    settled = ds.time.values > 1.0
+    # a zeroed run's first tick comes after the zeroing's readings
+    settled = ds.time.values > ds.time.values[0] + 1.0
     constant = np.flatnonzero(ds.stage.values == 0)[-int(4 * ds.attrs["loop_rate_hz"]) :]
     rms = [float(np.sqrt(np.mean(e[settled] ** 2))) for e in err]
     return rms, [float(e[constant].mean()) for e in err]
 
 
+def table_rows() -> list[tuple[str, dict, int, dict]]:
+    """(label, rig changes, command delay in ticks, zeroing section) of each row of the table:
+    ``MISMATCHES``, then the ``ZEROED`` rigs with the zeroing step on."""
+    rows = [(label, rig, delay, {}) for label, (rig, delay) in MISMATCHES.items()]
+    zeroing = {"enabled": True}
+    return rows + [(f"{label}, zeroed", *MISMATCHES[label], zeroing) for label in ZEROED]
+
+
 def table(laws: list[str]) -> None:
     rows = {}
-    for label, (rig, delay) in MISMATCHES.items():
+    labels = []
+    for label, rig, delay, zeroing in table_rows():
+        labels.append(label)
         for law in laws:
-            path = variant("quickstart", law, rig={**NOMINAL, **rig}, stages=SHORT_STAGES)
-            rows[label, law] = errors(run(path, law, delay))
+            path = variant(
+                "quickstart", law, rig={**NOMINAL, **rig}, stages=SHORT_STAGES, zeroing=zeroing
+            )
+            run_dir = run(path, law, delay)
+            rows[label, law] = errors(run_dir)
+            if zeroing:
+                measured = read_metadata(run_dir)["sensor_offsets_cmH2O"]
+                print(f"{label}, {law}: zeroing measured offsets p1 {measured[0]:+.3f}, "
+                      f"p2 {measured[1]:+.3f} cmH2O", flush=True)  # fmt: skip
     for title, which, fmt in (
         ("RMS true dP / Pavg error (cmH2O) after 1 s", 0, "{:.3f}"),
         ("bias: mean true dP / Pavg error over the last 4 s of the constant stage", 1, "{:+.3f}"),
@@ -176,7 +201,7 @@ def table(laws: list[str]) -> None:
         print(f"{title}; 30 s protocol, authors' model")
         print("| rig | " + " | ".join(laws) + " |")
         print("|---" * (len(laws) + 1) + "|")
-        for label in MISMATCHES:
+        for label in labels:
             cells = [" / ".join(fmt.format(v) for v in rows[label, law][which]) for law in laws]
             print(f"| {label} | " + " | ".join(cells) + " |")
         print(flush=True)

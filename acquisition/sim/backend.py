@@ -98,6 +98,7 @@ class SimBackend(Backend):
         self._host_time_s = 0.0
         self._frames: list = []
         self._frame_truth: list[np.ndarray] = []
+        self._open_level_cmH2O: float | None = None
         self._latency: list[float] = []
         self._latency_next = 0
         self._update_vessel_cache()
@@ -129,6 +130,15 @@ class SimBackend(Backend):
         """Settle the vessel at rest (zero pressure) and return the first reading."""
         return self._reading()
 
+    def open_sides_to(self, level_cmH2O: float | None) -> None:
+        """Open both sides to a reservoir at ``level_cmH2O`` (the set-up of the sensor
+        zeroing, ``elps.acquisition.zeroing``), from now until called with None: each tick
+        ends with P1 = P2 = the level (``SimRig.hold_sides_at``). Without it the closed
+        sides would not stay at the level at 0 V (the vessel settles, filling them)."""
+        self._open_level_cmH2O = level_cmH2O
+        if level_cmH2O is not None:
+            self.rig.hold_sides_at(level_cmH2O)
+
     def host_time_s(self) -> float:
         """Simulated host receive time of the last reading (s)."""
         return self._host_time_s
@@ -143,6 +153,8 @@ class SimBackend(Backend):
         self._update_vessel_cache()
         w = (self._volume - v0) / dt
         self.rig.advance(self.rig.dac(drive_V), valve_on, w, self._r_path)
+        if self._open_level_cmH2O is not None:
+            self.rig.hold_sides_at(self._open_level_cmH2O)
         t0 = self.t_true_s
         self._tick += 1
         if self.camera is not None:

@@ -263,6 +263,19 @@ class SimRig:
         state = self._state
         return float(state[P1]) / PA_PER_CMH2O, float(state[P2]) / PA_PER_CMH2O
 
+    def hold_sides_at(self, level_cmH2O: float) -> None:
+        """Set P1 and P2 to ``level_cmH2O``: both sides open to a reservoir at that level.
+
+        The fluid exchanged with the reservoir is booked in the leak volumes, so the volume
+        balance (``displaced_volume_m3`` = ``stored_volume_m3`` + the vessel's change) holds.
+        """
+        state, level_Pa = self._state, level_cmH2O * PA_PER_CMH2O
+        for p, leaked, compliance in zip(
+            (P1, P2), (VL1, VL2), self.cfg.side_compliance_m3_per_Pa, strict=True
+        ):
+            state[leaked] += compliance * (state[p] - level_Pa)
+            state[p] = level_Pa
+
     def path_flow_m3_s(self, path_resistance_Pa_s_per_m3: float) -> float:
         """Mean flow through pipettes and vessel from side 1 to side 2 (m^3/s)."""
         state = self._state

@@ -22,7 +22,8 @@ from elps.rundir import read_events, read_metadata, read_table
 RATE_HZ = 160.0
 OFFSETS = (0.8, -0.5)
 # a vessel that neither contracts nor distends: with the drives at 0 V the simulated sides
-# stay at exactly 0 cmH2O, the level a real rig's sides would be opened to for zeroing
+# stay at exactly 0 cmH2O, also over the emulators, whose rigs the zeroing cannot open to the
+# level (the sim backend's sides are open to it while zeroing: ``SimBackend.open_sides_to``)
 STILL_VESSEL = {"contraction_fraction": 0, "distensibility_per_cmH2O": 0}
 # one count of the 14-bit sensor is 0.0107 cmH2O; the noise (1.5 counts) averages out
 OFFSET_TOLERANCE_CMH2O = 0.01
@@ -109,6 +110,49 @@ def test_zeroing_measures_the_true_offsets_and_removes_them_from_every_reading(
     unzeroed = acquire(plain, tmp_path / "plain", progress=False).run_dir
     np.testing.assert_allclose(sensor_error_cmH2O(unzeroed), OFFSETS, atol=OFFSET_TOLERANCE_CMH2O)
     assert read_metadata(unzeroed)["sensor_offsets_cmH2O"] is None
+
+
+# The offset-free loop's own error in the mean over the last 2 s of the 4 s stage below, on
+# the same rig without sensor offsets: measured 0.0012-0.0026 (dP) and 0.0002-0.0010 (Pavg)
+# cmH2O at seeds 1-3.
+LOOP_RESIDUAL_CMH2O = 0.003
+
+
+def test_a_zeroed_run_holds_the_true_pressures_within_the_zeroing_uncertainty(
+    write_protocol, tmp_path
+):
+    """On a vessel that distends and contracts (at 0 V its closed sides would not stay at the
+    level), opened to 2 cmH2O for the zeroing: the offsets are measured, and the offset-free
+    loop (authors' model) holds the true dP and Pavg within 4 standard errors of the zeroing
+    (its scatter over its readings) of the references; unzeroed, the true dP is off by the
+    offsets' difference."""
+    offsets = (0.2, -0.2)
+
+    def hold(zeroing: dict, name: str):
+        data = small_protocol(
+            {"name": "hold", "duration_s": 4, "dP": 0.5, "Pavg": 3},
+            rig={"sensor_offset_cmH2O": list(offsets)},
+            zeroing=zeroing,
+            controller={"kind": "offset_free", "model": "reference"},
+        )
+        run_dir = acquire(
+            write_protocol(data, f"{name}.yaml"), tmp_path / name, progress=False
+        ).run_dir
+        truth, _ = read_table(run_dir / "truth.bin")
+        last = truth.t_true_s.values > truth.t_true_s.values[-1] - 2.0
+        error = (truth.dP.values[last].mean() - 0.5, truth.Pavg.values[last].mean() - 3.0)
+        return read_metadata(run_dir), np.array(error)
+
+    meta, error = hold({"enabled": True, "duration_s": 1.0, "level_cmH2O": 2.0}, "zeroed")
+    np.testing.assert_allclose(meta["sensor_offsets_cmH2O"], offsets, atol=OFFSET_TOLERANCE_CMH2O)
+    zeroing = meta["sensor_zeroing"]
+    # each offset is a mean of n readings: standard error std / sqrt(n); dP is their
+    # difference, Pavg half their sum
+    s1, s2 = np.array(zeroing["std_cmH2O"]) / np.sqrt(zeroing["n_samples"])
+    standard_error = np.hypot(s1, s2) * np.array([1.0, 0.5])
+    assert np.all(np.abs(error) <= 4 * standard_error + LOOP_RESIDUAL_CMH2O), error
+    _, unzeroed = hold({"enabled": False}, "plain")
+    assert unzeroed[0] == pytest.approx(-(offsets[0] - offsets[1]), abs=0.01)
 
 
 def test_a_rig_without_offsets_runs_unchanged_by_default(write_protocol, tmp_path):

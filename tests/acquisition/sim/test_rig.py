@@ -53,6 +53,21 @@ def test_volume_is_conserved_through_valve_switches_contractions_and_leaks():
     assert np.max(np.abs(errors)) < 1e-9 * max(volumes)
 
 
+def test_sides_held_at_a_level_read_it_and_the_volume_balance_holds():
+    """Both sides open to a reservoir (the zeroing's set-up): the true pressures are the level
+    whatever the drives do, the fluid exchanged with the reservoir is accounted for."""
+    cfg = RigConfig(sensor_noise_counts=0)
+    rig = SimRig(cfg, 1 / 160, 1e11, np.random.default_rng(0))
+    for _ in range(50):
+        rig.advance(rig.dac(np.array([0.5, 0.2])), False, 0.0, 1e11)
+        rig.hold_sides_at(2.0)
+    assert rig.true_pressures_cmH2O() == pytest.approx((2.0, 2.0), abs=1e-12)
+    assert rig.read(0.0).p1_cmH2O == pytest.approx(2.0, abs=0.011)  # one count
+    displaced = displaced_volume_m3(cfg, rig.state)
+    assert displaced > 0
+    assert stored_volume_m3(cfg, rig.state) == pytest.approx(displaced, rel=1e-9)
+
+
 @pytest.mark.parametrize(("t_s", "tolerance"), [(0.1, 0.25), (1.0, 0.25)])
 def test_differential_step_matches_reference_model(reference, t_s, tolerance):
     """+-0.1 V differential step: dP within 25 % of the authors' model at 0.1 s and 1 s."""
