@@ -19,6 +19,7 @@ from elps.metrics.contractions import (
     COLUMNS,
     SUMMARY_UNITS,
     find_contractions,
+    passive_at_pressure,
     summarize,
     summarize_stages,
 )
@@ -451,6 +452,8 @@ def test_summarize_stages_counts_each_stage_and_takes_tone_from_a_passive_stage(
         summarize_stages(noisy, ts, stage, ["a", "b", "c"], passive_stage="nope")
     with pytest.raises(InputError, match="stage_index"):
         summarize_stages(noisy, ts, stage + 5, ["a", "b", "c"])
+    with pytest.raises(InputError, match="stage_index: expected a 1-D array of stage indices"):
+        summarize_stages(noisy, ts, ["a"] * len(ts), ["a", "b", "c"])
     with pytest.raises(InputError, match="passive"):
         summarize_stages(
             noisy, ts, stage, ["a", "b", "c"], passive_stage="c", passive_diameter_um=700.0
@@ -543,3 +546,18 @@ def test_the_passive_diameter_follows_the_transmural_pressure_of_each_stage():
     given = summarize_stages(d, t, stage, names, passive_diameter_um=600.0)
     assert given.attrs["passive_source"] == "given: 600 µm at every Pavg"
     assert summarize_stages(d, t, stage, names).attrs["passive_source"] == ""
+
+
+def test_a_passive_ramp_of_one_and_a_half_cmh2o_gives_the_pressure_diameter_line():
+    """Passive stage 0: Pavg ramps 2 -> 3.5 cmH2O (1.44 cmH2O over its 2-98 %: above the
+    1 cmH2O a relation needs) along D = 500 + 40 Pavg um; stage 1 holds Pavg at 3 cmH2O.
+    The line, read at each stage's mean Pavg: 500 + 40 x 2.75 = 610 um and 500 + 40 x 3 =
+    620 um (not the passive stage's mean diameter, 610 um, for both)."""
+    t = np.arange(200) / 10.0
+    stages = np.repeat([0.0, 1.0], 100)
+    pavg = np.concatenate([np.linspace(2.0, 3.5, 100), np.full(100, 3.0)])
+    d = 500.0 + 40.0 * pavg
+    passive, how = passive_at_pressure(d, t, stages, stages == 0, pavg, "passive")
+    assert passive[0.0] == pytest.approx(610.0)
+    assert passive[1.0] == pytest.approx(620.0)
+    assert how.startswith("stage 'passive': D = 500 µm + 40 µm/cmH₂O × Pavg")

@@ -179,6 +179,10 @@ def test_a_noise_free_trace_is_fitted_outside_its_contractions_too(swinging):
     found = find_contractions(clean, ts, pavg_cmH2O=p)
     assert found.attrs["passive"]["n_samples"] > 0.5 * ts.size
     assert matched(found, onsets, ts[-1]) == (0, 0)
+    # each contraction's diameters are referred to its onset's pressure, and its EF is that
+    # of the referred diameters: (EDD^2 - ESD^2) / EDD^2
+    assert len(found) > 0
+    np.testing.assert_allclose(found["EF"], 1 - (found["ESD"] / found["EDD"]) ** 2)
 
 
 def test_fit_passive_refuses_bad_times_and_excursions():
@@ -192,3 +196,18 @@ def test_fit_passive_refuses_bad_times_and_excursions():
         fit_passive(d, ts, p, excursion_um=0.0)
     with pytest.raises(InputError, match="dP_cmH2O"):
         fit_passive(d, ts, p, np.zeros(5), excursion_um=5.0)
+
+
+def test_a_one_frame_glitch_is_no_contraction_and_stays_in_the_fit():
+    """A contraction is a stretch below the fit over 0.5 s, not one frame: a purely passive
+    trace, D = 600 + 20 (Pavg - 3) um at 30 fps, with a one-frame drop of 9 um (three times the
+    excursion) every 7 s keeps every sample in the fit (the drop, averaged over the 15 frames
+    of 0.5 s, is 0.6 um below it)."""
+    ts = np.arange(1800) / FPS
+    pavg = swinging_pavg(ts)
+    d = 600.0 + 20.0 * (pavg - 3.0)
+    glitches = np.arange(100, ts.size, 210)
+    d[glitches] -= 9.0
+    fit = fit_passive(d, ts, pavg, excursion_um=3.0)
+    assert fit.n_samples == ts.size
+    assert fit.slope_um_per_cmH2O == pytest.approx(20.0, abs=0.2)

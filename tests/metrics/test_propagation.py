@@ -8,7 +8,12 @@ import pytest
 from elps.acquisition.config import VesselConfig
 from elps.acquisition.sim.vessel import SimVessel, draw_vessel
 from elps.errors import InputError
-from elps.metrics.propagation import propagation, site_distance_mm, summarize_propagation
+from elps.metrics.propagation import (
+    _wave_fit,
+    propagation,
+    site_distance_mm,
+    summarize_propagation,
+)
 
 TICK = 1 / 160
 FPS = 30.0
@@ -67,6 +72,21 @@ def test_arrival_times_are_those_of_the_wave():
     expected = np.broadcast_to((x - x[0]) / 5.0, arrivals.shape)
     np.testing.assert_allclose(arrivals - arrivals[:, :1], expected, atol=0.002)
     assert out.attrs["position_mm"] == pytest.approx(x.tolist())
+
+
+def test_three_sites_give_the_least_squares_line_and_its_standard_error():
+    """Sites centred at 1, 2, 3 mm (windows 1 mm: distances 0.5, 1.5, 2.5 mm from the end at
+    0.5 mm), arrivals 0.10, 0.26, 0.40 s. By hand: slowness 0.3 / 2 = 0.15 s/mm (v = 6.667
+    mm/s), t0 = 0.25333 - 0.15 * 1.5 = 0.028333 s, residuals (-1, 2, -1) / 300 s, SSE =
+    1/15000 s^2 on 3 - 2 = 1 degree of freedom, SE(slowness) = sqrt(SSE / 1 / 2), SE(v) =
+    SE(slowness) / 0.15^2 = 0.2566 mm/s."""
+    fit = _wave_fit(np.array([1.0, 2.0, 3.0]), np.array([0.10, 0.26, 0.40]), 1.0, 0.05)
+    assert fit["direction"] == "+x"
+    assert fit["velocity_mm_s"] == pytest.approx(1 / 0.15)
+    assert fit["pacemaker_mm"] == pytest.approx(0.5)
+    assert fit["t_pacemaker_s"] == pytest.approx(17 / 600)
+    assert fit["velocity_se_mm_s"] == pytest.approx(np.sqrt(1 / 15000 / 2) / 0.15**2)
+    assert fit["residual_s"] == pytest.approx(np.sqrt(1 / 15000 / 3))
 
 
 def test_the_distance_to_a_window_is_its_median_distance():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -54,6 +55,8 @@ def test_paired_t_against_hand_computation():
     assert r.wilcoxon_method == "exact"
     assert r.wilcoxon_statistic == 0.0
     assert r.wilcoxon_p == pytest.approx(0.25)
+    with pytest.raises(dataclasses.FrozenInstanceError):  # a result, not a scratch pad
+        r.p = 0.5
 
 
 def test_paired_one_sided_and_n5_signed_rank_floor():
@@ -81,12 +84,19 @@ def test_paired_one_sided_and_n5_signed_rank_floor():
 def test_paired_drops_incomplete_pairs_and_checks_input():
     r = paired_test([5.0, 7.0, np.nan, 9.0], [3.0, 4.0, 1.0, 5.0])
     assert r.n == 3 and r.t == pytest.approx(3 * math.sqrt(3))
-    with pytest.raises(InputError, match="b"):
+    with pytest.raises(InputError, match=r"b: expected as many values as a \(3\).*got 2"):
         paired_test([1, 2, 3], [1, 2])
+    with pytest.raises(InputError, match=r"b: expected as many values as a \(2\).*got 3"):
+        paired_test([1, 2], [1, 2, 3])
+    big = np.arange(300.0)  # any size: 300 pairs, each b half a
+    assert paired_test(big, big / 2).n == 300
     with pytest.raises(InputError, match="at least 2"):
         paired_test([1.0, np.nan], [2.0, 3.0])
     with pytest.raises(InputError, match="alternative"):
         paired_test([1, 2, 3], [2, 3, 5], alternative="bigger")
+    for confidence in (0.0, 1.0, -0.5, 95.0):
+        with pytest.raises(InputError, match="confidence: expected a number in"):
+            paired_test([1, 2, 3], [2, 3, 5], confidence=confidence)
     with pytest.raises(InputError, match="a"):
         paired_test([[1, 2], [3, 4]], [1, 2])
     zero = paired_test([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])

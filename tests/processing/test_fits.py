@@ -70,6 +70,12 @@ def test_exponential_recovers_a_rise_to_a_plateau():
     line = fit_linear(x, y)
     assert fit.r2 > line.r2 and fit.aic < line.aic  # the levelling-off curve, as in Fig. 7
     assert fit.formula == "tau_w = offset + amplitude * exp(rate * (t_s - x0))"
+    # the curve the formula states, with the fitted numbers (at x0 and 50 s after it)
+    p = fit.params
+    np.testing.assert_allclose(
+        fit.predict(np.array([60.0, 110.0])),
+        [p["offset"] + p["amplitude"], p["offset"] + p["amplitude"] * math.exp(50 * p["rate"])],
+    )
 
 
 def test_exponential_without_offset_and_aic_prefers_a_line_for_linear_data():
@@ -98,6 +104,14 @@ def test_too_few_points_give_a_failed_fit_not_an_exception():
     fit = fit_exponential([0.0, 1.0, 2.0], [1.0, 2.0, 4.0])
     assert not fit.success and "at least 4" in fit.message and math.isnan(fit.r2)
     assert not fit_linear([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]).success  # one x value
+
+
+def test_x_and_y_must_be_two_flat_arrays_of_one_length():
+    message = r"x, y: expected two \(n,\) arrays of one shape, got \(3, 2\), \(3, 2\)"
+    with pytest.raises(InputError, match=message):
+        fit_linear(np.ones((3, 2)), np.ones((3, 2)))
+    with pytest.raises(InputError, match=r"got \(4,\), \(3,\)"):
+        fit_exponential(np.arange(4.0), np.arange(3.0))
 
 
 def _windows():

@@ -19,6 +19,7 @@ from elps.processing import diameter
 from elps.processing.importing import (
     CMH2O_PER_MMHG,
     import_recording,
+    probe,
     read_pressure_log,
 )
 from elps.processing.pipeline import process_run
@@ -90,6 +91,9 @@ def test_16_bit_and_8_bit_stacks_are_stored_losslessly(tmp_path):
         assert stored.dtype == frames.dtype and np.array_equal(stored, frames)
         # 8-bit frames go into the run's ordinary video store
         assert (run.video_source == run.camera_dir) == (bits == 8)
+        if bits == 16:  # a stack under 2 GiB is a classic TIFF (BigTIFF only where needed)
+            with tifffile.TiffFile(run.camera_dir / CAMERA_STACK) as stack:
+                assert not stack.is_bigtiff
 
 
 def test_an_ome_tiff_gives_the_pixel_size_and_the_frame_times(tmp_path):
@@ -112,6 +116,27 @@ def test_an_ome_tiff_gives_the_pixel_size_and_the_frame_times(tmp_path):
     assert run.metadata["import"]["frame_times"].endswith("OME DeltaT")
 
 
+def test_the_ome_frame_times_of_a_long_stack_are_used(tmp_path):
+    times = 0.2 + np.arange(300) / 20.0
+    tifffile.imwrite(
+        tmp_path / "long.ome.tif",
+        vessel_frames([30] * 300, shape=(24, 48), wall_px=3.0),
+        metadata={"axes": "TYX", "Plane": {"DeltaT": list(times), "DeltaTUnit": ["s"] * 300}},
+    )
+    run = read_run(import_recording(tmp_path / "long.ome.tif", 1.0, tmp_path / "run"))
+    assert np.allclose(run.frames["t_camera_s"], times - 0.2)
+
+
+def test_a_folder_holding_one_stack_is_that_stack(tmp_path):
+    frames = vessel_frames(OUTER_PX[:5], 255, shape=(24, 48), wall_px=3.0)
+    folder = tmp_path / "one"
+    folder.mkdir()
+    tifffile.imwrite(folder / "vessel.tif", frames)  # any name: it is the only recording
+    tifffile.imwrite(folder / "snapshot.tif", frames[0])  # a single page beside it
+    run = read_run(import_recording(folder, 1.0, tmp_path / "run", fps=4))
+    assert np.array_equal(np.concatenate(list(read_chunks(run.video_source))), frames)
+
+
 def test_a_folder_of_single_page_tiffs_is_read_in_natural_order(tmp_path):
     frames = vessel_frames(OUTER_PX[:12], 255)
     folder = tmp_path / "pages"
@@ -123,7 +148,7 @@ def test_a_folder_of_single_page_tiffs_is_read_in_natural_order(tmp_path):
     assert np.array_equal(stored, frames)
 
 
-def test_a_video_file_uses_its_container_frame_rate(tmp_path):
+def test_a_video_file_uses_its_container_frame_rate(tmp_path, capsys):
     frames = vessel_frames(OUTER_PX[:8], 255)
     with video.VideoWriter(tmp_path / "avi", 25.0, 160, 120) as writer:
         for frame in frames:
@@ -131,6 +156,10 @@ def test_a_video_file_uses_its_container_frame_rate(tmp_path):
     run = read_run(import_recording(tmp_path / "avi" / "video_0000.avi", 1.0, tmp_path / "run"))
     assert np.array_equal(np.concatenate(list(read_chunks(run.video_source))), frames)
     assert np.allclose(np.diff(run.frames["t_camera_s"]), 1 / 25)
+    # probing alone is quiet unless asked for progress (the import's bar is the caller's)
+    capsys.readouterr()
+    assert probe(tmp_path / "avi" / "video_0000.avi").n_frames == 8
+    assert capsys.readouterr().err == ""
 
 
 def test_a_pressure_log_is_aligned_by_time_and_converted_to_cmh2o(tmp_path):
@@ -216,14 +245,20 @@ def test_an_imported_run_is_processed_without_flow_and_with_its_pressures(tmp_pa
     assert any("no flow" in note for note in processed.attrs["notes"])
 
 
+def one_timed_ome_frame(path):
+    metadata = {"axes": "TYX", "Plane": {"DeltaT": [0.0], "DeltaTUnit": ["s"]}}
+    tifffile.imwrite(path, vessel_frames([60]), metadata=metadata)
+
+
 @pytest.mark.parametrize(
     ("make", "message"),
     [
         (lambda p: p.write_text("not a video"), "cannot be opened as a video"),
         (lambda p: p.with_suffix(".tif").write_bytes(b"II*\x00\x00\x00\x00\x00"), ".tif"),
         (lambda p: tifffile.imwrite(p.with_suffix(".tif"), vessel_frames([60])), "at least 2"),
+        (lambda p: one_timed_ome_frame(p.with_suffix(".ome.tif")), "at least 2"),
     ],
-    ids=["not a video", "empty stack", "one frame"],
+    ids=["not a video", "empty stack", "one frame", "one frame with its OME time"],
 )
 def test_what_is_not_a_recording_is_refused_and_nothing_is_written(tmp_path, make, message):
     source = tmp_path / "in" / "rec.avi"

@@ -97,6 +97,8 @@ def test_default_fits_per_stage(processed):
     assert fit.n == 2 and not fit.success  # a line through 2 points tells nothing
     failed = processed.fit("Q_mean", "exponential", "stage settle")  # 2 windows only
     assert not failed.success and "at least" in failed.message
+    for r in processed.fits:  # each fit is found by its quantity, model and selection
+        assert processed.fit(r.y, r.model, r.selection) is r
 
 
 def test_outputs_on_disk_match_the_tables(processed):
@@ -120,6 +122,9 @@ def test_outputs_on_disk_match_the_tables(processed):
     units = {c["name"]: c["unit"] for c in columns["windows"]}
     assert units["Q_mean"] == "uL/min" and units["true_Q_mean"] == "uL/min"
     assert all(c["description"] for c in columns["windows"])
+    described = {c["name"]: c["description"] for c in columns["windows"]}
+    assert described["true_Q_mean"] == described["Q_mean"] + " (simulator truth)"
+    assert not described["Q_mean"].endswith("(simulator truth)")
     fits = json.loads((out / "fits.json").read_text())
     assert len(fits) == len(processed.fits) and "formula" in fits[0]
     sync = json.loads((out / "sync.json").read_text())

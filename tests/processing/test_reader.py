@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import shutil
 
 import numpy as np
@@ -13,6 +14,7 @@ from conftest import small_protocol
 
 from elps.errors import InputError
 from elps.processing.reader import read_run
+from elps.rundir import FORMAT_VERSION
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +51,10 @@ def test_complete_run(run_dir):
     assert len(run.control) == 4 * 160 and len(run.truth) == len(run.control)
     assert run.is_simulated and run.um_per_px == 8.0 and run.stage_names == ["flow"]
     assert run.camera_dir == run_dir / "camera"
+    assert run.video_source == run.camera_dir  # 8-bit video segments, no 16-bit stack
     assert len(run.frames) == run.n_video_frames  # every logged frame is in the video
+    # the simulator's true diameter of every exposure, the dropped frames' included
+    assert run.frame_truth is not None and len(run.frame_truth) >= len(run.frames) > 0
     assert run.units["control"]["x1"] == "mm" and run.units["truth"]["Q_vessel"] == "uL/min"
     assert [e["kind"] for e in run.events][-1] == "safe_state"
 
@@ -63,6 +68,8 @@ def test_killed_run_loses_its_last_second_with_a_warning(copy, run_dir, caplog):
         run = read_run(copy)
     assert run.status == "running"
     assert "dropped its last 1 s" in caplog.text and "partial last record" in caplog.text
+    dropped_ticks = len(full.control) - 1 - len(run.control)  # the partial record aside
+    assert dropped_ticks > 150 and f"{dropped_ticks} tick(s)" in caplog.text
     t_end = min(full.control["t_host_s"].iloc[-2], full.frames["t_host_s"].iloc[-1]) - 1.0
     assert run.control["t_host_s"].iloc[-1] <= t_end
     assert run.control["t_host_s"].iloc[-1] > t_end - 0.01
@@ -105,6 +112,13 @@ def test_an_unknown_pacing_is_refused(copy):
     with pytest.raises(
         InputError, match=r"metadata.json: pacing 'fast'; expected one of realtime, lockstep"
     ):
+        read_run(copy)
+
+
+def test_a_run_of_another_format_version_is_refused_naming_its_metadata(copy):
+    _set_metadata(copy, format_version=FORMAT_VERSION + 1)
+    message = f"format_version {FORMAT_VERSION + 1}; expected {FORMAT_VERSION}"
+    with pytest.raises(InputError, match=re.escape(f"{copy / 'metadata.json'}: {message}")):
         read_run(copy)
 
 

@@ -33,6 +33,15 @@ def test_windows_tile_the_roi_along_the_axis():
     ]  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    "roi", [(-1, 0, 50, 50), (0, -1, 50, 50), (0, 0, 50, 101), (9, 0, 9, 50), (0, 50, 50, 20)]
+)
+def test_a_roi_outside_the_frame_or_empty_is_refused(roi):
+    expected = r"roi: expected 0 <= x0 < x1 <= 400 and 0 <= y0 < y1 <= 100, got \("
+    with pytest.raises(InputError, match=expected):
+        site_windows((100, 400), "horizontal", 2, roi)
+
+
 def test_each_site_measures_its_own_part_of_the_vessel(stepped):
     frames, along = stepped
     table = track_sites(frames, 4, um_per_px=4.0)
@@ -63,8 +72,10 @@ def test_each_site_measures_its_own_part_of_the_vessel(stepped):
 def test_bad_arguments_name_themselves(stepped, kwargs, name):
     with pytest.raises(InputError, match=name):
         track_sites(stepped[0], **kwargs)
-    with pytest.raises(InputError, match="frames"):
+    with pytest.raises(InputError, match=r"frames: expected a \(n, h, w\) stack of frames"):
         track_sites(stepped[0][0], 2)
+    with pytest.raises(InputError, match=r"frames: expected a \(n, h, w\) stack of frames"):
+        track_sites(np.zeros((0, 120, 160)), 2)
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pypdf
 import pytest
 from rendering import chromium_images, pdf_pages_as_png
 from scipy import stats
@@ -14,11 +15,14 @@ from scipy import stats
 from elps.errors import InputError
 from elps.reports.cohort import (
     cohort_table,
+    cohort_tests,
     common_parent,
     compared_stages,
     vessel_ids,
     write_cohort_report,
+    write_runs_cohort,
 )
+from elps.reports.content import RunOutcome
 
 NO_FLOW = [6.0, 5.2, 7.1, 6.4, 5.8]
 FLOW = [4.1, 4.5, 5.0, 4.2, 4.9]
@@ -70,9 +74,46 @@ def test_paired_frequency_test_and_files(tmp_path):
     assert csv.loc["frequency", "p"] == pytest.approx(ref.pvalue)
     back = pd.read_csv(tmp_path / "cohort" / "cohort_metrics.csv", index_col=["vessel", "stage"])
     assert back.loc[("seed2", "flow"), "frequency"] == FLOW[2]
-    # a small cohort's tests, chart and table share one A4 page
+    # a small cohort's tests, chart and table share one A4 page: Table 1 (the tests), the
+    # chart, Table 2 (the metrics)
+    (page,) = pypdf.PdfReader(report.out_dir / "cohort_report.pdf").pages
+    text = " ".join(page.extract_text().split())
+    assert "Table 1. Paired tests between the stages." in text
+    assert "Table 2. Contraction metrics per vessel and stage." in text
     assert len(pdf_pages_as_png(report.out_dir / "cohort_report.pdf", tmp_path / "png")) == 1
     assert chromium_images(report.out_dir / "cohort_report.html", tmp_path) == (1, 0)
+
+
+def test_a_value_with_a_single_complete_pair_is_left_out_of_the_tests():
+    """EF is known in both stages for one vessel only: no test of it (a paired test needs
+    two pairs); frequency, complete for all five, is tested."""
+    pairs = enumerate(zip(NO_FLOW, FLOW, strict=True))
+    metrics = {f"seed{k}": _metrics(a, b) for k, (a, b) in pairs}
+    for k in range(1, 5):
+        metrics[f"seed{k}"].loc["flow", "EF"] = np.nan
+    tests = cohort_tests(cohort_table(metrics), "no_flow", "flow")
+    assert tests.index.tolist() == ["frequency"]
+    assert tests.loc["frequency", "n"] == 5
+
+
+def test_the_cohort_of_processed_runs_goes_into_cohort_beside_them(tmp_path):
+    outcomes = [
+        RunOutcome(
+            run_dir=tmp_path / "runs" / f"seed{k}",
+            processed_dir=tmp_path / "runs" / f"seed{k}" / "processed",
+            html=tmp_path / "runs" / f"seed{k}" / "processed" / "report.html",
+            pdf=tmp_path / "runs" / f"seed{k}" / "processed" / "report.pdf",
+            metrics=_metrics(a, b),
+            warnings=(),
+        )
+        for k, (a, b) in enumerate(zip(NO_FLOW, FLOW, strict=True))
+    ]
+    report = write_runs_cohort(outcomes)
+    assert report.out_dir == tmp_path / "runs" / "cohort"
+    assert (tmp_path / "runs" / "cohort" / "cohort_report.pdf").is_file()
+    assert report.table.index.get_level_values("vessel").unique().tolist() == [
+        f"seed{k}" for k in range(5)
+    ]
 
 
 def test_runs_without_diameter_give_a_cohort_report_without_tests(tmp_path):
