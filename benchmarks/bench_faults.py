@@ -58,6 +58,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import IO
 from unittest import mock
 
 import numpy as np
@@ -166,14 +167,24 @@ class Emulator:
 
 
 def start_acquire(
-    protocol_path: Path, run_dir: Path, backend: str, port: str | None
+    protocol_path: Path,
+    run_dir: Path,
+    backend: str,
+    port: str | None,
+    *extra: str,
+    output: IO[str] | None = None,
 ) -> subprocess.Popen:
-    args = [*_command("acquire"), str(protocol_path), "--out", str(run_dir), "--quiet"]
+    """``elps-acquire`` on ``protocol_path`` (sim: paced; else on ``port``) with ``extra``
+    arguments; its stdout and stderr piped, or written to ``output`` (a long run, whose
+    warnings would fill a pipe nobody reads meanwhile)."""
+    args = [*_command("acquire"), str(protocol_path), "--out", str(run_dir), "--quiet", *extra]
     if backend == "sim":
         args.append("--realtime")
     else:
         args += ["--backend", backend, "--port", port, "--reset-wait-s", "0.3"]
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pipe = subprocess.PIPE if output is None else output
+    stderr = subprocess.PIPE if output is None else subprocess.STDOUT
+    return subprocess.Popen(args, stdout=pipe, stderr=stderr, text=True)
 
 
 def wait_for(proc: subprocess.Popen, ready: Callable[[], bool], timeout_s: float = 60) -> bool:

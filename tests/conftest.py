@@ -6,9 +6,12 @@ from __future__ import annotations
 import importlib.util
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import TypeVar
 
 import pytest
 import yaml
@@ -90,3 +93,63 @@ def start_realtime_run():
             proc.wait()
         proc.stdout.close()
         proc.stderr.close()
+
+
+T = TypeVar("T")
+
+
+class EncoderGate:
+    """The video encoder (``cv2.VideoWriter`` as ``elps.video`` calls it) behind a gate: each
+    frame it is handed waits until the test opens the gate, so that an encoder is slow by
+    construction, not by the machine's speed. ``blocked`` is set once a frame waits."""
+
+    def __init__(self) -> None:
+        self.open = threading.Event()
+        self.blocked = threading.Event()
+
+    def run_while_shut(self, work: Callable[[], T], timeout_s: float = 30.0) -> T:
+        """Once a frame waits at the gate: ``work()`` in a thread while the gate stays shut,
+        then the gate opens. Fails if ``work`` did not return within ``timeout_s``
+        (generous): it waited for the encoder."""
+        assert self.blocked.wait(timeout_s), "no frame reached the encoder"
+        result: list[T] = []
+        thread = threading.Thread(target=lambda: result.append(work()))
+        thread.start()
+        thread.join(timeout_s)
+        waited = thread.is_alive()
+        self.open.set()
+        thread.join()
+        assert not waited, "it waited for the encoder"
+        return result[0]
+
+    def writer_class(self, real: type) -> type:
+        """A stand-in for ``real`` (``cv2.VideoWriter``) whose ``write`` waits at the gate."""
+        gate = self
+
+        class GatedVideoWriter:
+            def __init__(self, *args: object) -> None:
+                self._writer = real(*args)
+
+            def isOpened(self) -> bool:  # noqa: N802 (cv2's name)
+                return self._writer.isOpened()
+
+            def write(self, frame: object) -> None:
+                gate.blocked.set()
+                if not gate.open.wait(60):
+                    raise TimeoutError("the test never opened the encoder's gate")
+                self._writer.write(frame)
+
+            def release(self) -> None:
+                self._writer.release()
+
+        return GatedVideoWriter
+
+
+@pytest.fixture
+def encoder_gate(monkeypatch) -> EncoderGate:
+    """An :class:`EncoderGate` in front of every video writer opened during the test."""
+    import cv2
+
+    gate = EncoderGate()
+    monkeypatch.setattr(cv2, "VideoWriter", gate.writer_class(cv2.VideoWriter))
+    return gate

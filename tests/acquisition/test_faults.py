@@ -16,20 +16,24 @@ from elps.acquisition.session import SerialOptions, acquire
 from elps.errors import InputError
 
 FAULT_TICK = 100
+TIMEOUT_S = 2.0
+"""The host's sample timeout: generous, so that a loaded machine's pause before the fault is
+not a lost device; the ``stall`` fault outlasts it (STALL_S)."""
+STALL_S = 4.0
 
 REASONS = {
     ("link", "disconnect"): "fault: link lost",
     ("link", "garbage"): "fault: corrupted frame",
     ("link", "corrupt"): "fault: corrupted frame",
     ("link", "truncate"): "fault: corrupted frame",
-    ("link", "stall"): "fault: no sample from the device for 200 ms",
+    ("link", "stall"): "fault: no sample from the device for 2000 ms",
     ("link", "reset"): "fault: device reset during the run",
     ("link", "interlock"): "interlock: Pressure(s) out of range",
     ("uno32", "disconnect"): "fault: link lost",
     ("uno32", "garbage"): "fault: unexpected line from the board at tick 100",
     ("uno32", "corrupt"): "fault: unexpected line from the board at tick 100",
     ("uno32", "truncate"): "fault: line cut short",
-    ("uno32", "stall"): "fault: no line from the board for 200 ms",
+    ("uno32", "stall"): "fault: no line from the board for 2000 ms",
     ("uno32", "reset"): "fault: unexpected line from the board at tick 100: 'ELPS Uno32",
     ("uno32", "interlock"): "interlock: Pressure(s) out of range!",
 }
@@ -46,13 +50,13 @@ def test_fault_is_safe_within_two_ticks_and_recorded(write_protocol, tmp_path, b
             "stages": [{"name": "flow", "duration_s": 2, "dP": 1.0, "Pavg": 3}],
         }
     )
-    faults = [Fault.parse(f"{kind}@{FAULT_TICK}:0.4" if kind == "stall" else f"{kind}@100")]
+    faults = [Fault.parse(f"{kind}@{FAULT_TICK}:{STALL_S}" if kind == "stall" else f"{kind}@100")]
     if backend == "link":
         emulator = LinkEmulator(load_protocol(path), faults=faults)
     else:
         emulator = Uno32Emulator(load_protocol(path), faults=faults, start_delay_s=0)
     thread = emulator.start()
-    opts = SerialOptions(port=emulator.port, reset_wait_s=0.3)
+    opts = SerialOptions(port=emulator.port, reset_wait_s=0.3, timeout_s=TIMEOUT_S)
     run = acquire(path, tmp_path / "run", backend=backend, serial_options=opts, progress=False)
     deadline = time.monotonic() + 30.0  # generous: only a device that never goes safe fails
     while not [e for e in emulator.log if e["kind"] == "safe" and e["tick"] >= FAULT_TICK]:

@@ -78,12 +78,9 @@ def _fake_acquire(calls: list):
     return acquire
 
 
-def test_rt_priority_runs_the_link_loop_under_fifo_and_a_refusal_only_warns(
-    write_protocol, tmp_path, monkeypatch, caplog
-):
-    """A real link run over the emulator: the control loop asks for SCHED_FIFO at the given
-    priority; the system refuses (an unprivileged user), a warning says so and the run
-    completes in the normal class."""
+def _refused_fifo(monkeypatch) -> list[tuple[int, int, int]]:
+    """``os.sched_setscheduler`` refusing as for an unprivileged user; the list it returns
+    gets each (pid, policy, priority) asked."""
     asked = []
 
     def refuse(pid, policy, param):
@@ -91,16 +88,31 @@ def test_rt_priority_runs_the_link_loop_under_fifo_and_a_refusal_only_warns(
         raise PermissionError(errno.EPERM, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    path = write_protocol(small_protocol({"name": "a", "duration_s": 0.5, "dP": 0, "Pavg": 3}))
+    return asked
+
+
+def _link_run(path: Path, out: Path, *args: str) -> int:
+    """``elps-acquire PATH --out OUT ARGS`` against the link emulator (its port appended)."""
     emulator = LinkEmulator(load_protocol(path))
     thread = emulator.start()
-    out = tmp_path / "run"
-    argv = [str(path), "--backend", "link", "--port", emulator.port, "--out", str(out)]
+    argv = [str(path), "--out", str(out), "--port", emulator.port, "--timeout-s", "2", *args]
     try:
-        assert acquire_main([*argv, "--rt-priority", "7", "--timeout-s", "2", "--quiet"]) == 0
+        return acquire_main([*argv, "--quiet"])
     finally:
         emulator.stop()
         thread.join(2)
+
+
+def test_rt_priority_runs_the_link_loop_under_fifo_and_a_refusal_only_warns(
+    write_protocol, tmp_path, monkeypatch, caplog
+):
+    """A real link run over the emulator: the control loop asks for SCHED_FIFO at the given
+    priority; the system refuses (an unprivileged user), a warning says so and the run
+    completes in the normal class."""
+    asked = _refused_fifo(monkeypatch)
+    path = write_protocol(small_protocol({"name": "a", "duration_s": 0.5, "dP": 0, "Pavg": 3}))
+    out = tmp_path / "run"
+    assert _link_run(path, out, "--backend", "link", "--rt-priority", "7") == 0
     assert asked == [(0, os.SCHED_FIFO, 7)]
     assert any(
         r.levelno == logging.WARNING and "SCHED_FIFO, priority 7" in r.getMessage()
@@ -110,14 +122,20 @@ def test_rt_priority_runs_the_link_loop_under_fifo_and_a_refusal_only_warns(
     assert (meta["status"], meta["backend"], meta["ticks"]) == ("completed", "link", 80)
 
 
-def test_rt_priority_is_forwarded_for_the_protocols_link_backend(write_protocol, monkeypatch):
-    calls = []
-    monkeypatch.setattr(session, "acquire", _fake_acquire(calls))
-    path = str(write_protocol(small_protocol(backend="link", port="/dev/ttyACM0")))
-    assert acquire_main([path, "--rt-priority", "42", "--quiet"]) == 0
-    assert acquire_main([path, "--quiet"]) == 0
-    assert [c["serial_options"].realtime_priority for c in calls] == [42, None]
-    assert calls[0]["backend"] is None  # the protocol's, decided in acquire
+def test_rt_priority_is_forwarded_for_the_protocols_link_backend(
+    write_protocol, tmp_path, monkeypatch
+):
+    """No --backend: the protocol's link backend takes --rt-priority (real runs over the
+    emulator); without it the loop asks for nothing."""
+    asked = _refused_fifo(monkeypatch)
+    stage = {"name": "a", "duration_s": 0.5, "dP": 0, "Pavg": 3}
+    path = write_protocol(small_protocol(stage, backend="link"))
+    assert _link_run(path, tmp_path / "fifo", "--rt-priority", "42") == 0
+    assert _link_run(path, tmp_path / "normal") == 0
+    assert asked == [(0, os.SCHED_FIFO, 42)]
+    for out in ("fifo", "normal"):
+        meta = json.loads((tmp_path / out / "metadata.json").read_text())
+        assert (meta["status"], meta["backend"]) == ("completed", "link")
 
 
 @pytest.mark.parametrize(

@@ -90,6 +90,17 @@ def test_open_run_has_streams_units_truth_and_frames(write_protocol, tmp_path):
     assert (run.run_dir / "protocol.yaml").read_text() == path.read_text()
 
 
+def wait_for_rows(proc, run_dir: Path, n_rows: int, timeout_s: float = 120.0) -> int:
+    """Wait (generously: CI is slow) until the running acquisition has at least ``n_rows``
+    control rows on disk; returns how many it has."""
+    row_bytes = 8 * len(CONTROL_COLUMNS)
+    deadline = time.monotonic() + timeout_s
+    while (rows := (run_dir / "control.bin").stat().st_size // row_bytes) < n_rows:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    return rows
+
+
 def test_killed_process_leaves_a_readable_run_with_every_row_it_flushed(
     write_protocol, start_realtime_run, tmp_path
 ):
@@ -100,13 +111,8 @@ def test_killed_process_leaves_a_readable_run_with_every_row_it_flushed(
         small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}, camera=True)
     )
     run_dir = tmp_path / "run"
-    row_bytes = 8 * len(CONTROL_COLUMNS)
     proc, _ = start_realtime_run(path, run_dir)
-    deadline = time.monotonic() + 120
-    while (run_dir / "control.bin").stat().st_size < 2 * 160 * row_bytes:
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.02)
-    rows_on_disk = (run_dir / "control.bin").stat().st_size // row_bytes
+    rows_on_disk = wait_for_rows(proc, run_dir, 2 * 160)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     ds = elps.open_run(run_dir)
@@ -122,7 +128,7 @@ def test_sigterm_aborts_with_a_reason_and_a_safe_state(
     path = write_protocol(small_protocol({"name": "long", "duration_s": 60, "dP": 1, "Pavg": 3}))
     run_dir = tmp_path / "run"
     proc, _ = start_realtime_run(path, run_dir)
-    time.sleep(1.0)
+    wait_for_rows(proc, run_dir, 160)  # mid-run: a second of rows on disk
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 1
     meta = json.loads((run_dir / "metadata.json").read_text())

@@ -110,16 +110,18 @@ def test_segment_boundaries_and_ranges(tmp_path):
     np.testing.assert_array_equal(np.array([f for _, f in one_thread]), frames[3:12])
 
 
-def test_full_queue_drops_frames_without_blocking_and_counts_them(tmp_path):
-    frames = _frames(60, height=480, width=640)
-    with VideoWriter(tmp_path, 30.0, 640, 480, codec="FFV1", queue_frames=1) as writer:
-        indices = [writer.write(f) for f in frames]
+def test_full_queue_drops_frames_without_blocking_and_counts_them(tmp_path, encoder_gate):
+    """The encoder held up on frame 0 (by the test's gate), a one-frame queue: frame 1 waits
+    in the queue and the other 58 are refused at once, counted as dropped; every accepted
+    frame is in the video."""
+    frames = _frames(60)
+    with VideoWriter(tmp_path, 30.0, W, H, codec="FFV1", queue_frames=1) as writer:
+        indices = [writer.write(frames[0])]
+        indices += encoder_gate.run_while_shut(lambda: [writer.write(f) for f in frames[1:]])
         dropped = writer.dropped_frames
-    accepted = [i for i, index in enumerate(indices) if index is not None]
-    assert dropped > 0 and dropped + len(accepted) == 60
-    assert [indices[i] for i in accepted] == list(range(len(accepted)))
-    np.testing.assert_array_equal(load_frames(tmp_path), frames[accepted])
-    assert writer.frames_encoded == len(accepted)
+    assert indices == [0, 1] + [None] * 58 and dropped == 58
+    np.testing.assert_array_equal(load_frames(tmp_path), frames[:2])
+    assert writer.frames_encoded == 2
 
 
 def _complete_frames_by_index(path: Path, size: int) -> int:

@@ -67,45 +67,65 @@ def test_frame_counter_turns_timestamp_gaps_into_counter_gaps():
     )
 
 
-def test_replay_gives_the_files_frames_on_its_timeline(clip):
+class ManualTime:
+    """Stands in for the ``time`` module of elps.acquisition.hardware.capture: ``monotonic``
+    reads a clock that only ``sleep`` moves, so that a replay's pacing is exact whatever the
+    machine's speed (a reader late by a period or more skips frames, as a camera's would)."""
+
+    def __init__(self) -> None:
+        self.now_s = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now_s
+
+    def sleep(self, duration_s: float) -> None:
+        self.now_s += max(0.0, duration_s)
+
+
+@pytest.fixture
+def manual_time(monkeypatch) -> ManualTime:
+    clock = ManualTime()
+    monkeypatch.setattr(capture_module, "time", clock)
+    return clock
+
+
+def test_replay_gives_the_files_frames_on_its_timeline(clip, manual_time):
+    """A reader that is never late gets every frame, each at its time from the first read
+    (the replay waits for it: none comes early), with its camera time."""
     path, frames = clip
     source = VideoFileSource(path)
     assert (source.fps, source.width_px, source.height_px) == (100.0, W, H)
+    t_start = manual_time.now_s
     got = []
-    t_start = time.monotonic()
     while (item := source.read()) is not None:
         got.append(item)
     source.close()
-    index = [f.frame_index for f, _ in got]  # all of them unless the machine stalls
-    assert index[0] == 0 and index[-1] == len(frames) - 1 and np.all(np.diff(index) > 0)
+    assert [f.frame_index for f, _ in got] == list(range(len(frames)))
     for frame, _ in got:
         np.testing.assert_array_equal(frame.image, frames[frame.frame_index])
         assert frame.camera_time_s == frame.frame_index / 100.0
-    host = np.array([t for _, t in got])
-    assert np.all(np.diff(host) > 0)
-    # paced like the camera: no frame reaches the host before its time
-    assert np.all(host - t_start >= np.array(index) / 100.0)
+    host = np.array([t for _, t in got]) - t_start
+    np.testing.assert_allclose(host, np.arange(len(frames)) / 100.0, atol=1e-9)
 
 
-def test_replay_skips_the_frames_a_slow_reader_missed(clip):
+def test_replay_skips_the_frames_a_slow_reader_missed(clip, manual_time):
     path, frames = clip
-    source = VideoFileSource(path, loop=True)  # a loaded machine may sleep past the clip's end
+    source = VideoFileSource(path, loop=True)
     first, _ = source.read()
-    time.sleep(0.055)  # at least 5.5 periods at 100 fps
+    manual_time.sleep(0.055)  # the reader comes back 5.5 periods later
     later, _ = source.read()
     source.close()
-    assert first.frame_index == 0 and later.frame_index >= 5
-    np.testing.assert_array_equal(later.image, frames[later.frame_index % len(frames)])
-    assert later.camera_time_s == later.frame_index / 100.0
+    assert (first.frame_index, later.frame_index) == (0, 5)
+    np.testing.assert_array_equal(later.image, frames[5])
+    assert later.camera_time_s == 5 / 100.0
 
 
-def test_looped_replay_runs_on_like_a_camera(clip):
+def test_looped_replay_runs_on_like_a_camera(clip, manual_time):
     path, frames = clip
     source = VideoFileSource(path, fps=1000.0, loop=True)
     got = [source.read()[0] for _ in range(150)]
     source.close()
-    index = np.array([f.frame_index for f in got])
-    assert np.all(np.diff(index) > 0) and index[-1] >= 149
+    assert [f.frame_index for f in got] == list(range(150))  # on through 2.5 passes
     for frame in got:
         np.testing.assert_array_equal(frame.image, frames[frame.frame_index % len(frames)])
 
@@ -160,22 +180,26 @@ def test_recorder_logs_the_stored_frames_and_counts_the_missing_ones(tmp_path):
     np.testing.assert_array_equal(load_frames(tmp_path / "camera"), frames[delivered])
 
 
-def test_a_slow_encoder_costs_frames_not_waiting(tmp_path):
-    """A burst far beyond what the encoder's one-frame queue takes: the frames it refuses are
-    counted as dropped and leave no row, and every row's frame is in the video."""
-    recorder, table = _recorder(tmp_path, 640, 480, queue_frames=1)
-    image = np.random.default_rng(0).integers(0, 256, (480, 640), dtype=np.uint8)
-    refused = sum(
-        recorder.record(CameraFrame(k, float("nan"), k / 30, image, False), k / 30) is None
-        for k in range(100)
-    )
+def test_a_slow_encoder_costs_frames_not_waiting(tmp_path, encoder_gate):
+    """The encoder held up on the first frame (by the test's gate) behind a one-frame queue:
+    of a burst of 99 more, one waits in the queue and 98 are refused at once, counted as
+    dropped, leaving no row; every row's frame is in the video."""
+    recorder, table = _recorder(tmp_path, queue_frames=1)
+    frames = clip_frames(100)
+
+    def record(k: int) -> int | None:
+        return recorder.record(CameraFrame(k, float("nan"), k / 30, frames[k], False), k / 30)
+
+    stored = [record(0)]
+    stored += encoder_gate.run_while_shut(lambda: [record(k) for k in range(1, 100)])
     recorder.close()
     table.close()
-    assert refused > 0
-    assert recorder.stored == 100 - refused and recorder.dropped_frames == refused
+    assert stored == [0, 1] + [None] * 98
+    assert (recorder.stored, recorder.dropped_frames) == (2, 98)
     rows, _ = read_table(tmp_path / "camera" / "frames")
-    assert len(rows) == recorder.stored == count_frames(tmp_path / "camera")
-    np.testing.assert_array_equal(rows["video_index"], np.arange(len(rows)))
+    np.testing.assert_array_equal(rows["frame_index"], [0, 1])
+    np.testing.assert_array_equal(rows["video_index"], [0, 1])
+    np.testing.assert_array_equal(load_frames(tmp_path / "camera"), frames[:2])
 
 
 def _protocol(write_protocol, camera: dict) -> object:
@@ -319,13 +343,24 @@ class GatedCamera:
         self.closed.set()
 
 
-def _capture(tmp_path, camera, stall_s: float):
+def _capture(tmp_path, camera, stall_s: float, clock=None):
+    """A capture thread on ``camera``; its run clock ``clock``, or the s since now."""
     recorder, table = _recorder(tmp_path)
     t0 = time.monotonic()
-    thread = capture_module.CaptureThread(
-        camera, recorder, lambda: time.monotonic() - t0, stall_s=stall_s
-    )
+    clock = clock or (lambda: time.monotonic() - t0)
+    thread = capture_module.CaptureThread(camera, recorder, clock, stall_s=stall_s)
     return thread, table
+
+
+class RunClock:
+    """A run clock that moves only when the test sets ``now_s``: the stall watchdog sees the
+    silences the test makes, not the pauses of a loaded machine."""
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
 
 
 def _messages(events) -> list[str]:
@@ -364,9 +399,10 @@ def test_a_stalled_camera_is_reported_once_per_stall_and_its_return_too(tmp_path
 def test_a_camera_that_keeps_delivering_is_never_reported_stalled(tmp_path, clip):
     path, frames = clip
     camera = FaultyCamera(VideoFileSource(path, loop=True), "stall", at_s=1e9)
-    thread, table = _capture(tmp_path, camera, stall_s=0.5)
+    # a stall time far beyond a frame period (10 ms) and beyond a loaded machine's pauses
+    thread, table = _capture(tmp_path, camera, stall_s=2.0)
     thread.start()
-    assert wait_until(lambda: thread.recorder.stored >= 100)  # 1 s of frames at 100 fps
+    assert wait_until(lambda: thread.recorder.stored >= 300)  # 3 s of frames at 100 fps
     thread.stop()
     table.close()
     assert thread.events == []
@@ -381,28 +417,36 @@ def test_a_camera_that_keeps_delivering_is_never_reported_stalled(tmp_path, clip
     ],
 )
 def test_a_lost_camera_is_reported_once_and_not_as_a_stall(tmp_path, clip, fault, first):
-    """The stream ended or failed: the camera is lost for good, one event, no stall after it;
-    a hung camera is a stall that never ends."""
+    """The stream ended or failed: the camera is lost for good, one event, and no stall
+    however long the silence after it; a hung camera is a stall that never ends. The run
+    clock stands still until the fault, so that only the silence after it can be a stall."""
     path, frames = clip
     camera = FaultyCamera(VideoFileSource(path, loop=True), fault, at_s=0.2)
-    thread, table = _capture(tmp_path, camera, stall_s=0.2)
+    clock = RunClock()
+    thread, table = _capture(tmp_path, camera, stall_s=0.2, clock=clock)
     thread.start()
-    assert wait_until(lambda: camera.fired_s is not None and thread.events)
-    time.sleep(0.5)  # time for a (wrong) stall event to follow
+    assert wait_until(lambda: camera.fired_s is not None)
+    if fault != "hang":  # the capture itself reports the loss
+        assert wait_until(lambda: thread.events)
+    clock.now_s = 1e3  # long after the last frame
+    assert wait_until(lambda: thread.events)
+    time.sleep(0.5)  # ten of the watchdog's checks: time for a (wrong) stall event to follow
     thread.stop()
     table.close()
     assert len(thread.events) == 1 and thread.events[0][1].startswith(first)
     assert thread.events[0][2]["frames"] == thread.recorder.stored > 0
 
 
-def test_faulty_camera_passes_frames_until_its_fault(clip):
+def test_faulty_camera_passes_frames_until_its_fault(clip, manual_time):
+    """``end`` 0.05 s after the first read: the frames of those 0.05 s at 100 fps, in order,
+    then the end (5 to 7: a read that began before the moment gets its frame, and where a
+    sum of periods falls against 0.05 s is the floating point's)."""
     path, frames = clip
     camera = FaultyCamera(VideoFileSource(path), "end", at_s=0.05)
     got = []
     while (item := camera.read()) is not None:
         got.append(item[0].frame_index)
-    assert camera.fired_s is not None and 0 < len(got) < len(frames)
-    assert got == list(range(got[0], got[0] + len(got)))
+    assert camera.fired_s is not None and got == list(range(len(got))) and 5 <= len(got) <= 7
     with pytest.raises(ValueError, match="fault: expected one of stall, hang, end, fail"):
         FaultyCamera(VideoFileSource(path), "melt", at_s=0)
 

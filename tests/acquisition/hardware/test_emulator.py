@@ -166,7 +166,8 @@ def test_a_lockstep_rehearsal_is_processed_on_the_device_clock(write_protocol, t
     """The README's rehearsal: ``elps-emulate link`` (lockstep, the default) and
     ``elps-acquire --backend link``. The 12 s protocol passes in a fraction of that on the
     host; the run records ``pacing: lockstep`` and processing times its ticks by the device
-    clock, so they span the protocol and each 6 s stage holds its 5 s window."""
+    clock (one tick per period, whatever the host's times), so they span the protocol and
+    each 6 s stage holds its 5 s window."""
     path = write_protocol(
         small_protocol(
             {"name": "rest", "duration_s": 6, "dP": 0, "Pavg": 3},
@@ -175,14 +176,15 @@ def test_a_lockstep_rehearsal_is_processed_on_the_device_clock(write_protocol, t
     )
     rehearsal = run_over("link", path, tmp_path / "rehearsal")
     assert run_metadata(rehearsal)["pacing"] == "lockstep"
-    host_s = float(rehearsal.t_host_s[-1] - rehearsal.t_host_s[0])
-    # faster than real time, even on a loaded machine (how much faster: bench_link.py)
-    assert host_s < 12 - 1, f"lockstep took {host_s:.1f} s of host time: nothing to squeeze"
-    # elps.open_run's time axis is the device's clock too (the README's plotting snippet)
-    assert float(rehearsal.time[-1]) == pytest.approx(12 - 1 / 160, abs=2 / 160)
+    # elps.open_run's time axis is the device's clock too (the README's plotting snippet),
+    # however long the host took (how much faster than real time: bench_link.py)
+    device_s = rehearsal.t_device_s.values - float(rehearsal.t_device_s[0])
+    np.testing.assert_allclose(device_s, np.arange(12 * 160) / 160, atol=1e-6)
+    np.testing.assert_allclose(rehearsal.time.values - float(rehearsal.time[0]), device_s)
     result = process_run(tmp_path / "rehearsal", write=False, progress=False)
     t_s = result.ticks["t_s"].to_numpy()
-    assert t_s[-1] - t_s[0] == pytest.approx(12 - 1 / 160, abs=2 / 160)
+    np.testing.assert_allclose(t_s - t_s[0], device_s, atol=1e-9)
+    assert any(n.startswith("lockstep run") for n in result.attrs["notes"])
     assert result.sync["device"]["method"] == "device"
     windows = result.windows
     assert list(windows["stage_name"]) == ["rest", "flow"]
