@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from elps.acquisition.config import VesselConfig
 from elps.acquisition.sim.vessel import SimVessel, draw_vessel
 from elps.errors import InputError
 from elps.metrics.propagation import (
+    _arrival,
     _wave_fit,
     propagation,
     site_distance_mm,
@@ -127,3 +129,14 @@ def test_bad_input_names_the_argument(kwargs, name):
     }
     with pytest.raises(InputError, match=name):
         propagation(**(args | kwargs))
+
+
+def test_a_flank_that_rises_however_slowly_is_not_timed():
+    """Diameters inside the fitted part of the fall (20-80 % from EDD) but rising by
+    0.5 µm/s: no falling flank, so no arrival (NaN), as for a steep rise."""
+    row = pd.Series({"EDD": 100.0, "ESD": 90.0, "t_start": 0.0, "t_min": 3.0})
+    t = np.arange(4.0)
+    assert np.isnan(_arrival(t, 92.0 + 0.5 * t, row))
+    assert np.isnan(_arrival(t, 92.0 + 2.0 * t, row))
+    # the same points falling at 0.5 µm/s pass half depth (95 µm) 3 s before t = 0
+    assert _arrival(t, 93.5 - 0.5 * t, row) == pytest.approx(-3.0)

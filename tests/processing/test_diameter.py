@@ -713,3 +713,31 @@ def test_sixteen_bit_frames_keep_their_precision():
     assert _rms(narrow["outer_diameter"] - wide["outer_diameter"]) < 0.3
     with pytest.raises(InputError, match="uint8 .* or uint16"):
         track_frames(scene.frames.astype(np.int32))
+
+
+def test_the_wall_model_fit_recovers_the_edges_and_blur_of_model_walls():
+    """Three walls of the model itself (:func:`_wall_basis`): background 1, a wall 0.6
+    darker from its outer edge at 0 to its inner edge at 5, 6 or 7 px, a lumen 0.3 above the
+    wall, blurred by a Gaussian of 1.5 px; measured 0.5 px too thick (as blur makes them).
+    The fit gives the edges and the blur back, free or with the blur given."""
+    t = np.arange(-8.0, 16.0)
+    inner_px = np.array([5.0, 6.0, 7.0])
+    sigma_px = np.full(3, 1.5)
+    y = diameter._wall_basis(t, np.zeros(3), inner_px, sigma_px) @ [1.0, -0.6, 0.0, 0.3]
+    for sigma in (None, sigma_px):
+        outer, inner, blur = diameter._fit_wall(t, y, np.ones_like(y), inner_px + 0.5, sigma)
+        np.testing.assert_allclose(outer, 0.0, atol=1e-3)
+        np.testing.assert_allclose(inner, inner_px, atol=1e-3)
+        np.testing.assert_allclose(blur, 1.5, atol=1e-3)
+
+
+def test_a_walls_dark_band_ends_where_the_profile_is_back_above_half_way():
+    """Window [0, 20): background 1 (the brightest of its outer half), a suture (0.2) at
+    u = 3-5 and the wall (0.3, darkest at u = 12) in its inner half. Walking out from the
+    wall the profile is back above 0.65 at u = 11: the outer edge is searched from there
+    less the derivative's reach (2 sigma = 2 px), u = 9; the suture is not the wall."""
+    side = np.ones(30)
+    side[3:6] = 0.2
+    side[12:17] = 0.3
+    start = diameter._wall_band(side[None, None], np.array([[0.0]]), np.array([[20.0]]), 1.0)
+    assert start.tolist() == [[9]]

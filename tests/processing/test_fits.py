@@ -158,3 +158,12 @@ def test_fits_table_has_one_row_per_fit_and_every_parameter():
         assert {name, f"{name}_stderr", f"{name}_ci_low", f"{name}_ci_high"} <= set(table)
     assert np.isnan(table.loc[0, "rate"]) and np.isnan(table.loc[1, "slope"])
     assert table.loc[0, "r2"] == pytest.approx(1.0)
+
+
+def test_a_failed_exponential_fit_reports_its_reference_x():
+    """``x0`` is the smallest x used, also when the fit fails for too few points; with no
+    point at all it keeps the default 0 (as a linear fit's), not a made-up x."""
+    assert fit_exponential([2.5, 1.5, 3.0], [1.0, 2.0, 4.0]).x0 == 1.5
+    empty = fit_exponential([np.nan, 1.0], [1.0, np.nan])
+    assert not empty.success and empty.n == 0 and empty.x0 == 0.0
+    assert empty.as_dict()["x0"] == 0.0

@@ -15,7 +15,7 @@ import tifffile
 from elps import video
 from elps.errors import InputError
 from elps.frames import CAMERA_STACK, read_chunks
-from elps.processing import diameter
+from elps.processing import diameter, importing
 from elps.processing.importing import (
     CMH2O_PER_MMHG,
     import_recording,
@@ -234,6 +234,32 @@ def test_a_vasotracker_folder_gives_frame_times_pressures_and_event_marks(tmp_pa
     assert [m["message"] for m in marks] == ["a", "b"]
     assert np.allclose([m["t_host_s"] for m in marks], [t[10] - t[0], t[40] - t[0]])
     assert json.loads((run_dir / "metadata.json").read_text())["backend"] == "import"
+
+
+def test_a_mark_after_the_last_saved_frame_is_on_the_last_tick(tmp_path):
+    """The trace's last row (frame 159, 0.1 s after the last saved page): its mark keeps its
+    time and is put on the run's last tick (29 of 30 frames), not on a tick past the end."""
+    folder, _, t = _vasotracker_folder(tmp_path)
+    pd.DataFrame({"#": [1], "Time": ["00:00:08"], "Frame": [159], "Label": ["end"]}).to_csv(
+        folder / "20260101_Exp01_table.csv", index=False
+    )
+    run_dir = import_recording(folder, 1.5, tmp_path / "run")
+    (mark,) = [e for e in read_events(run_dir / "events.jsonl") if e["kind"] == "mark"]
+    assert mark["t_host_s"] == pytest.approx(t[59] - t[0], abs=1e-6)
+    assert mark["tick"] == 29 == len(read_run(run_dir).control) - 1
+
+
+def test_the_frame_times_of_a_multi_z_ome_file_are_its_first_focal_plane(tmp_path):
+    """A TZYX OME-TIFF (3 times, 2 focal planes): one frame time per time point, the DeltaT
+    of its Z = 0 plane (the planes are listed T-major: t0z0, t0z1, t1z0, ...)."""
+    deltas = [0.0, 0.05, 0.5, 0.55, 1.25, 1.3]
+    tifffile.imwrite(
+        tmp_path / "z.ome.tif",
+        np.zeros((3, 2, 8, 8), np.uint16),
+        metadata={"axes": "TZYX", "Plane": {"DeltaT": deltas, "DeltaTUnit": ["s"] * 6}},
+    )
+    _, times = importing._ome(tmp_path / "z.ome.tif", 3)
+    np.testing.assert_allclose(times, [0.0, 0.5, 1.25])
 
 
 def test_an_imported_run_is_processed_without_flow_and_with_its_pressures(tmp_path):

@@ -14,7 +14,12 @@ from micrometer_images import HARD, SHAPE, ruling_image
 from scipy import ndimage
 
 from elps.errors import InputError
-from elps.processing.micrometer import calibrate_scale, measure_ruling, read_grey_image
+from elps.processing.micrometer import (
+    _detrended,
+    calibrate_scale,
+    measure_ruling,
+    read_grey_image,
+)
 
 
 def draws(seed: int, n: int) -> list[tuple[float, float]]:
@@ -146,3 +151,13 @@ def test_calibrate_scale_names_the_image_when_it_holds_no_ruling(tmp_path):
         calibrate_scale(path, 10.0)
     with pytest.raises(InputError, match="spacing_um"):
         calibrate_scale(path, 0.0)
+
+
+def test_the_detrending_leaves_out_where_a_periods_window_runs_off_either_end():
+    """The trend at s is the profile's mean over [s - p/2, s + p/2] (samples 1 px wide, the
+    profile from -0.5 to 19.5): with p = 4 px it is defined for s from 1.5 to 17.5 only,
+    NaN at 0, 1, 18 and 19. A straight profile less its moving average is 0 elsewhere."""
+    s = np.arange(20.0)
+    out = _detrended(s, 3.0 + 0.5 * s, 4.0)
+    assert np.flatnonzero(np.isnan(out)).tolist() == [0, 1, 18, 19]
+    np.testing.assert_allclose(out[2:18], 0.0, atol=1e-12)

@@ -240,6 +240,27 @@ def test_elps_process_command(plain_run, tmp_path, capsys):
     )
 
 
+def test_an_uncalibrated_run_gives_its_lengths_in_pixels(video_run, processed, tmp_path):
+    """No ``um_per_px`` in the camera metadata: the tracker's lengths (diameters, centre,
+    spreads) are in px, the same frames' µm divided by the 3.5 µm/px; the other columns
+    keep their units."""
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(video_run, bare, ignore=shutil.ignore_patterns("processed"))
+    meta = json.loads((bare / "metadata.json").read_text())
+    del meta["camera"]["um_per_px"]
+    (bare / "metadata.json").write_text(json.dumps(meta))
+    result = process_run(bare, window_s=2.0, womersley_frequency_hz=0.1, progress=False)
+    units = result.units["frames"]
+    lengths = ("outer_diameter", "inner_diameter", "center", "outer_spread", "inner_spread")
+    assert {k: units[k] for k in lengths} == dict.fromkeys(lengths, "px")
+    assert (units["confidence"], units["tilt_deg"], units["jump"]) == ("1", "deg", "bool")
+    np.testing.assert_allclose(
+        result.frames["outer_diameter"], processed.frames["outer_diameter"] / 3.5, rtol=1e-6
+    )
+
+
 def test_a_killed_run_is_processed_without_its_last_second(video_run, tmp_path, caplog):
     """A run cut as a kill leaves it: no final status, a partial record, a half-written
     video segment."""

@@ -3,6 +3,9 @@ simulated run with offsets and 100 ppm drift on both the device and the camera."
 
 from __future__ import annotations
 
+import json
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 import yaml
@@ -12,6 +15,7 @@ from elps.errors import InputError
 from elps.processing.pipeline import process_run
 from elps.processing.reader import read_run
 from elps.processing.sync import (
+    ClockFit,
     ClockRateError,
     device_clock,
     dropped_frame_count,
@@ -207,3 +211,31 @@ def test_without_the_fixed_latencies_the_error_is_those_latencies(offset_run):
     )
     assert result.sync["tick_error"]["mean_s"] == pytest.approx(0.0005, abs=1e-4)
     assert result.sync["frame_error"]["mean_s"] == pytest.approx(0.012, abs=5e-4)
+
+
+def test_a_device_clock_without_latency_maps_its_first_reading_onto_its_arrival():
+    """No ``latency_s`` given: none is subtracted, the first reading is its arrival."""
+    fit = ClockFit.device_time(np.array([12.5, 12.75, 13.0]), np.array([0.003, 0.1, 0.2]))
+    assert fit.latency_s == 0.0
+    np.testing.assert_allclose(fit.to_host([12.5, 13.0]), [0.003, 0.503], atol=1e-12)
+
+
+def test_clock_and_host_times_must_be_one_dimensional():
+    """Two (2, 3) arrays have one shape but are no (n,) series of times."""
+    grid = np.arange(6.0).reshape(2, 3)
+    with pytest.raises(InputError, match=r"one shape \(n,\), got \(2, 3\), \(2, 3\)"):
+        fit_clock(grid, grid)
+    with pytest.raises(InputError, match=r"one shape \(n,\)"):
+        ClockFit.device_time(grid, grid)
+
+
+def test_a_frame_counter_fit_read_back_from_json_is_still_a_frame_period():
+    """``as_dict`` of a counter fit rebuilt from its saved fields (as a reader of sync.json
+    would) gives ``frame_period_s`` = the rate, not a drift and offset in s."""
+    index = np.arange(300)
+    camera = 0.5 + index / 30.0
+    fit = fit_clock(index, camera, name="counter", method="robust_ls", clock_unit="frame")
+    rebuilt = ClockFit(**json.loads(json.dumps(asdict(fit))))
+    saved = rebuilt.as_dict()
+    assert saved["frame_period_s"] == pytest.approx(1 / 30.0, rel=1e-9)
+    assert "drift_ppm" not in saved and "offset_s" not in saved

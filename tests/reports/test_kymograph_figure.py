@@ -56,3 +56,15 @@ def test_without_a_timed_contraction_there_is_the_whole_run_only():
     d = np.full((X_MM.size, T_S.size), 500.0)
     (whole,) = panels(kymograph_figure(T_S, X_MM, d, wave("none")))
     assert whole.get_xlim() == pytest.approx((0.0, 19.9))
+
+
+def test_each_arrival_is_a_white_dot_with_a_thin_black_edge():
+    """The arrivals drawn over the map: 2.5 pt white dots, edged in black 0.4 pt wide (thin
+    enough not to hide the map), one per site at that site's arrival time."""
+    d = np.full((X_MM.size, T_S.size), 500.0)
+    whole = panels(kymograph_figure(T_S, X_MM, d, wave("none")))[0]
+    (dots,) = [line for line in whole.lines if line.get_marker() == "o"]
+    np.testing.assert_allclose(dots.get_xdata(), [5.0, 5.2, 5.4])
+    np.testing.assert_allclose(dots.get_ydata(), X_MM)
+    assert (dots.get_markersize(), dots.get_markeredgewidth()) == (2.5, 0.4)
+    assert (dots.get_markerfacecolor(), dots.get_markeredgecolor()) == ("white", "k")

@@ -13,15 +13,19 @@ from matplotlib.figure import Figure
 
 from elps.reports.pdf import (
     A4_IN,
+    BOTTOM_IN,
     CELL_PAD_PT,
+    GAP_IN,
+    LEADING,
     MARGIN_IN,
+    ROW_PAD_IN,
     TEXT_WIDTH_PT,
     Document,
     _cell_lines,
     _lines,
     _natural_widths,
 )
-from elps.reports.style import FIGURE_WIDTH_IN, FONT_PT, text_width_pt
+from elps.reports.style import FIGURE_WIDTH_IN, FONT_PT, SMALL_PT, text_width_pt
 from elps.reports.tables import Table
 
 SIZE_PT = 9.0
@@ -112,3 +116,39 @@ def test_a_wrapping_cell_is_broken_to_its_column_less_the_padding():
         words = line.split(" ")
         width = sum(text_width_pt(w, FONT_PT) for w in words) + space * (len(words) - 1)
         assert width <= 120.0 - 2 * CELL_PAD_PT
+
+
+def test_a_tables_notes_are_one_block_then_a_gap():
+    """A table's notes follow one another line after line (no paragraph gap between them);
+    the next block starts ``GAP_IN`` below the last."""
+    notes = ("ᵃ First note.", "ᵇ Second note.")
+    table = Table(caption="", header=("stage", "EF"), rows=(("flow", "0.3"),), notes=notes)
+    doc = Document("footer")
+    doc.new_page()
+    doc.table(table)
+    # texts are placed in inches from the page's bottom (their top at Document.y from its top)
+    top_in = [A4_IN[1] - t.get_position()[1] for t in doc.page.texts if t.get_text() in notes]
+    line_in = SMALL_PT * LEADING / 72.0
+    assert top_in[1] - top_in[0] == pytest.approx(line_in)
+    assert doc.y == pytest.approx(top_in[1] + line_in + GAP_IN)
+
+
+def test_a_balanced_table_asks_for_one_row_more_than_its_share():
+    """Nine rows in two columns side by side: the room the table asks for is its header,
+    its even share of the rows (4.5) and one row more (a column may take one row more than
+    its share), with the 0.03 in above and 0.05 in below. With that room left it stays on
+    the page; with 0.01 in less it starts the next one, whole."""
+    rows = tuple((f"r{k}", "0.5") for k in range(1, 10))
+    table = Table(caption="", header=("stage", "EF"), rows=rows)
+    line_in = FONT_PT * LEADING / 72.0
+    header_in = 0.08 + line_in + 0.01  # rules and gaps, the header row
+    asked_in = 0.03 + header_in + (4.5 + 1) * (line_in + ROW_PAD_IN) + 0.05
+    labels = [label for label, _ in rows]
+    for short_in, pages in ((-0.001, 1), (0.01, 2)):
+        doc = Document("footer")
+        doc.new_page()
+        doc.y = A4_IN[1] - BOTTOM_IN - asked_in + short_in
+        doc.table(table, columns=2)
+        shown = [[t.get_text() for t in page.texts] for page in doc.pages]
+        assert len(shown) == pages
+        assert [t for t in shown[-1] if t.startswith("r")] == labels

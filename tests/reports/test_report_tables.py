@@ -100,3 +100,14 @@ def test_the_fits_table_counts_the_fits_not_made_only_when_there_are_some():
     assert made.rows[0][:5] == ("flow Q", "stage flow", "linear", "12", "0.988")
     two_missing = tables.fits_table(fits, "Fits", units, not_made=2).notes
     assert two_missing == (made.notes[0], tables.NOT_MADE.format(n=2))
+
+
+def test_only_the_duration_row_of_the_metrics_table_has_three_digits():
+    """Every other quantity keeps four significant digits (one after ``duration_s`` in the
+    alphabet as much as one before it)."""
+    metrics = pd.DataFrame(
+        {"duration_s": [5.9994], "frequency": [12.3456], "stroke_volume": [0.123456]},
+        index=["a"],
+    )
+    rows = tables.metrics_table(metrics, "m").rows
+    assert [row[1] for row in rows] == ["6", "12.35", "0.1235"]

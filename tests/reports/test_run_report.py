@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import re
+import types
 
 import numpy as np
 import pandas as pd
@@ -23,6 +24,9 @@ from elps.metrics.contractions import SUMMARY_UNITS
 from elps.processing.pipeline import process_run
 from elps.reports import figures, style, tables
 from elps.reports.content import (
+    COVERAGE_LIMIT,
+    _diameter_unit,
+    _kymograph,
     build_run_report,
     diameter_trace,
     quality_warnings,
@@ -167,6 +171,48 @@ def test_quality_warnings(processed):
     assert f"{len(processed.windows)} of {len(processed.windows)} windows" in text
     assert "stage flow: dP RMS tracking error 0.500" in text
     assert len(found) == 7
+
+
+def test_coverage_at_the_limit_or_above_draws_no_warning(processed):
+    """Only the windows with a diameter coverage below :data:`COVERAGE_LIMIT` (90 %) are
+    listed: 100 % and exactly 90 % are not."""
+    tracking = figures.tracking_errors(processed.ticks, ["no_flow", "flow"])
+    n = len(processed.windows)
+    coverage = np.ones(n)
+    coverage[1], coverage[2] = COVERAGE_LIMIT, 0.5
+    run = dataclasses.replace(
+        processed,
+        frames=pd.DataFrame({"confidence": [0.9] * 10}),  # tracked frames, all confident
+        windows=processed.windows.assign(diameter_coverage=coverage),
+    )
+    (warning,) = quality_warnings(run, {"status": "completed"}, [], tracking)
+    window = processed.windows["window"].iloc[2]
+    assert warning == f"1 of {n} windows with diameter coverage below 90% (windows {window})"
+
+
+def test_the_diameter_unit_is_the_tracked_frames_unit(processed):
+    """A run tracked from its video without a calibration draws its diameters in px; a
+    run whose diameter is the simulator's truth, in µm."""
+    px = {**processed.units, "frames": {"inner_diameter": "px"}}
+    video = dataclasses.replace(
+        processed, attrs={**processed.attrs, "diameter_source": "video"}, units=px
+    )
+    truth = dataclasses.replace(
+        processed, attrs={**processed.attrs, "diameter_source": "truth"}, units=px
+    )
+    assert (_diameter_unit(video), _diameter_unit(truth)) == ("px", "um")
+
+
+def test_the_kymograph_caption_gives_both_site_centres_to_three_digits():
+    """Sites at 0.1234 and 1.2345 mm: the caption says 0.123–1.23 mm (3 significant
+    digits each) and counts the contractions, with none timed."""
+    x = np.array([0.1234, 0.6789, 1.2345])
+    t = np.arange(4.0)
+    sites = types.SimpleNamespace(site_diameters=lambda: (np.ones((3, 4)), t, x), ticks=None)
+    waves = pd.DataFrame({"direction": ["none"]})
+    caption, _ = _kymograph(sites, ["a"], waves, "um", pd.DataFrame())
+    assert "at 3 sites along the vessel (centres 0.123–1.23 mm from the frame's edge)" in caption
+    assert "1 contraction: 0 timed as a travelling wave, 1 at once" in caption
 
 
 def test_report_content(processed):
