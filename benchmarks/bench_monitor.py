@@ -33,11 +33,17 @@
    ``--compare-page APP_JS`` (e.g. ``git show HEAD:monitor/static/app.js > /tmp/app.js``)
    the pages alternate between the package's script and that one, in turns.
 
+With ``--split-cpus`` (root, Linux): the rig side on CPU 0 — this process (the control
+loop and its threads), the emulator, the probe and the kernel's unbound workqueues (which do
+the tty flip-buffer work, ``/sys/devices/virtual/workqueue/cpumask``, restored at the end) —
+and Chromium and the monitor process on the other CPUs: the set-up docs/monitor.md suggests
+for a rig PC that shows pages locally.
+
 The machine is shared with other engineers' work on 2 cores: timings are pessimistic and
 vary from minute to minute (hence the interleaving).
 
 Run: python benchmarks/bench_monitor.py [--duration-s 120] [--chunks 6] [--long-s 3600] [--fifo]
-     [--skip-memory] [--skip-timing] [--page-s 0] [--compare-page APP_JS]
+     [--skip-memory] [--skip-timing] [--page-s 0] [--compare-page APP_JS] [--split-cpus]
 """
 
 from __future__ import annotations
@@ -113,9 +119,8 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICK_S
 
 
-def chromium_cpu_s() -> dict[int, tuple[str, float]]:
-    """CPU time (s) of each Chromium process started by this benchmark, with its kind
-    (``renderer``, ``gpu-process``, ``utility``, ... from its ``--type=``, else ``browser``)."""
+def descendants() -> list[int]:
+    """The processes this benchmark started, and theirs (the playwright driver, Chromium)."""
     children: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -124,10 +129,19 @@ def chromium_cpu_s() -> dict[int, tuple[str, float]]:
             except OSError:  # gone meanwhile
                 continue
             children.setdefault(ppid, []).append(int(entry.name))
-    todo, out = [os.getpid()], {}
+    todo, out = list(children.get(os.getpid(), [])), []
     while todo:
         pid = todo.pop()
+        out.append(pid)
         todo += children.get(pid, [])
+    return out
+
+
+def chromium_cpu_s() -> dict[int, tuple[str, float]]:
+    """CPU time (s) of each Chromium process started by this benchmark, with its kind
+    (``renderer``, ``gpu-process``, ``utility``, ... from its ``--type=``, else ``browser``)."""
+    out = {}
+    for pid in descendants():
         try:
             command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
             if "chromium" in command.split(" ", 1)[0]:
@@ -140,6 +154,35 @@ def chromium_cpu_s() -> dict[int, tuple[str, float]]:
         except (OSError, IndexError):
             pass
     return out
+
+
+WORKQUEUE_CPUMASK = Path("/sys/devices/virtual/workqueue/cpumask")
+
+
+class SplitCpus:
+    """``--split-cpus``: the rig side (this process's threads from now on, its children, the
+    unbound workqueues) on CPU 0, the browser and the monitor on the others."""
+
+    def __init__(self) -> None:
+        self.rig, self.rest = {0}, set(range(1, os.cpu_count() or 1))
+        if not self.rest:
+            raise SystemExit("--split-cpus: needs at least 2 CPUs")
+        self.saved_mask = WORKQUEUE_CPUMASK.read_text().strip()
+        WORKQUEUE_CPUMASK.write_text("1\n")
+        os.sched_setaffinity(0, self.rig)
+
+    def place(self, pids) -> None:
+        """Move processes (Chromium's, the monitor) off the rig's CPU; children they fork
+        later inherit it."""
+        for pid in pids:
+            try:
+                os.sched_setaffinity(pid, self.rest)
+            except ProcessLookupError:  # gone meanwhile
+                pass
+
+    def close(self) -> None:
+        WORKQUEUE_CPUMASK.write_text(self.saved_mask + "\n")
+        os.sched_setaffinity(0, self.rig | self.rest)
 
 
 class Probe:
@@ -289,8 +332,10 @@ def rss_mb(pid: int) -> float:
 class Monitored:
     """A monitor process for ``run_dir`` with ``pages`` pages open in ``browser``."""
 
-    def __init__(self, run_dir: Path, browser, pages: int) -> None:
+    def __init__(self, run_dir: Path, browser, pages: int, split: SplitCpus | None) -> None:
         self.monitor = launch.start(run_dir, "127.0.0.1", 0)
+        if split is not None:
+            split.place([self.monitor.process.pid])
         before = chromium_cpu_s()
         self.pages = [browser.new_page() for _ in range(pages)]
         for page in self.pages:
@@ -350,7 +395,7 @@ def timing(args, browser, tmp: Path) -> None:
                 out = tmp / f"{name}_{chunk}"
                 monitored = None
                 if pages is not None:
-                    monitored = Monitored(out, browser, pages)
+                    monitored = Monitored(out, browser, pages, args.split)
                     bench_link.acquire = functools.partial(plain_acquire, live=True)
                 probe = Probe() if priority else None
                 try:
@@ -491,6 +536,11 @@ def main() -> None:
     parser.add_argument(
         "--compare-page", metavar="APP_JS", help="also measure the pages with this app.js"
     )
+    parser.add_argument(
+        "--split-cpus",
+        action="store_true",
+        help="the loop, emulator and kernel workqueues on CPU 0, browser and monitor elsewhere",
+    )
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright
 
@@ -498,13 +548,24 @@ def main() -> None:
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (a shared machine)")
     with sync_playwright() as playwright:
         browser = launch_chromium(playwright)
-        if not args.skip_timing:
-            timing(args, browser, tmp)
-        if not args.skip_memory:
-            memory(args, browser, tmp)
-        if args.page_s > 0:
-            page_cost(args, browser, tmp)
+        args.split = SplitCpus() if args.split_cpus else None
+        if args.split is not None:  # the driver and every Chromium process started so far
+            args.split.place(descendants())
+        try:
+            run_all(args, browser, tmp)
+        finally:
+            if args.split is not None:
+                args.split.close()
         browser.close()
+
+
+def run_all(args, browser, tmp: Path) -> None:
+    if not args.skip_timing:
+        timing(args, browser, tmp)
+    if not args.skip_memory:
+        memory(args, browser, tmp)
+    if args.page_s > 0:
+        page_cost(args, browser, tmp)
 
 
 if __name__ == "__main__":
