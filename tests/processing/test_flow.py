@@ -216,7 +216,17 @@ def test_eq9_against_the_simulators_true_mean_flow(sim_run):
     rel9 = np.abs(w["Q_eq9"] - true_q)[flowing] / true_q[flowing]
     rel = np.abs(w["Q_mean"] - true_q)[flowing] / true_q[flowing]
     assert rel9.max() <= 0.02  # acceptance: Eq. 9 within 2 % on 5 s windows
-    assert rel.max() <= 0.005  # with the compliance storage removed
+    # with the compliance storage removed: within 0.1 % where the window holds neither the
+    # dP step's transient (the window starting at 5 s) nor a valve switch (whose 20 ms closure
+    # and the switch feedforward move the syringes without reaching the vessel), 0.6 % there
+    t = ticks["t_s"].to_numpy()
+    toggles = t[np.flatnonzero(np.diff(ticks["valve"].to_numpy()) != 0) + 1]
+    start = w["t_start_s"].to_numpy()
+    switched = np.array([np.any((toggles >= a) & (toggles < a + 5.0)) for a in start])
+    transient = switched | np.isclose(start, 5.0, atol=0.01)
+    assert switched.sum() >= 1 and transient.sum() >= 2  # the fixture has both kinds
+    assert rel[~transient[flowing]].max() <= 0.001
+    assert rel.max() <= 0.006
     assert rel.max() < rel9.max()
     true_share = _per_window(truth["vessel_share"], w)
     np.testing.assert_allclose(w["vessel_share"][flowing], true_share[flowing], rtol=0.03)
@@ -239,7 +249,11 @@ def test_instantaneous_flow_against_the_truth(sim_run):
     )
     # the ramp fills the compliances: C dP/dt / 2 ~ 1.2 µL/min the syringes push but the
     # vessel never sees; only the model-corrected estimate removes it
-    ramp = (ticks["stage"] == 2).to_numpy() & (ticks["t_s"] > 21).to_numpy()
+    # (away from the valve switch, whose closure is not compliance storage)
+    t = ticks["t_s"].to_numpy()
+    toggles = t[np.flatnonzero(np.diff(ticks["valve"].to_numpy()) != 0) + 1]
+    switching = np.any(np.abs(t[:, None] - toggles[None, :]) < 0.25, axis=1)
+    ramp = (ticks["stage"] == 2).to_numpy() & (t > 21) & ~switching
     storage = np.mean(plain - true_q, where=ramp)
     assert storage == pytest.approx(4.05e-12 * 0.1 * 98.0665 / 2 * 6e10, rel=0.2)
     assert abs(np.mean(q - true_q, where=ramp)) < 0.1 * storage
