@@ -735,11 +735,7 @@ def summarize_stages(
     passive_of: dict[float, float | None] = {s: passive_diameter_um for s in present}
     source = f"given: {passive_diameter_um:.4g} µm at every Pavg" if passive_diameter_um else ""
     if passive_stage is not None:
-        if passive_stage not in names:
-            raise InputError(
-                f"passive_stage (elps-process --passive-stage): {passive_stage!r} is not a "
-                f"stage of this run; expected one of {', '.join(names)}"
-            )
+        check_passive_stage(passive_stage, names)
         in_passive = stages == names.index(passive_stage)
         if not in_passive.any():
             raise InputError(f"passive_stage: no samples in stage {passive_stage!r}")
@@ -769,6 +765,16 @@ def summarize_stages(
 
 PASSIVE_PRESSURE_RANGE_cmH2O = 1.0
 """A passive stage whose Pavg spans at least this (2-98 %) gives a passive relation."""
+
+
+def check_passive_stage(passive_stage: str, names: Sequence[str]) -> None:
+    """Refuse a passive stage (``elps-process --passive-stage``) that is not one of the run's
+    stage ``names``, with the names it could be."""
+    if passive_stage not in names:
+        raise InputError(
+            f"passive_stage (elps-process --passive-stage): {passive_stage!r} is not a "
+            f"stage of this run; expected one of {', '.join(names)}"
+        )
 
 
 def passive_at_pressure(

@@ -16,7 +16,7 @@ import importlib.util
 REQUIRED_MODULES = ("starlette", "uvicorn", "websockets")
 """What the server needs beyond the package's own dependencies (the ``monitor`` extra)."""
 
-INSTALL_HINT = 'pip install "elps[monitor]"'
+INSTALL_HINT = 'pip install "elps[monitor]" (from a checkout: pip install ".[monitor]")'
 
 
 def missing_dependencies() -> str | None:

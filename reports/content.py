@@ -27,7 +27,12 @@ from matplotlib.figure import Figure, FigureBase
 import elps
 from elps.errors import InputError
 from elps.metrics.contractions import COLUMNS as CONTRACTION_COLUMN_UNITS
-from elps.metrics.contractions import SUMMARY_UNITS, find_contractions, summarize_stages
+from elps.metrics.contractions import (
+    SUMMARY_UNITS,
+    check_passive_stage,
+    find_contractions,
+    summarize_stages,
+)
 from elps.metrics.propagation import propagation, summarize_propagation
 from elps.processing.gaps import CameraGap, gap_warning
 from elps.processing.pipeline import (
@@ -916,7 +921,11 @@ def process_and_report(
 ) -> RunOutcome:
     """Process a run (:func:`elps.processing.pipeline.process_run` with ``options``), write
     its outputs and its report into ``RUN_DIR/processed/`` (``passive_stage``,
-    ``passive_diameter_um``: :func:`build_run_report`)."""
+    ``passive_diameter_um``: :func:`build_run_report`). A passive stage the run does not
+    have is refused before anything is written."""
+    names = [s["name"] for s in read_metadata(Path(run_dir)).get("stages") or []]
+    if passive_stage is not None and names:
+        check_passive_stage(passive_stage, names)
     processed = process_run(run_dir, **{**options, "write": True})
     report = write_run_report(
         processed,

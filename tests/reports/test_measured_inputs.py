@@ -78,3 +78,13 @@ def test_elps_process_takes_them_and_refuses_both_passive_sources(run, capsys):
         process_main([str(run), "--passive-stage", "no_flow", "--passive-diameter-um", "600"])
     assert exit_.value.code == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_an_unknown_passive_stage_is_refused_before_anything_is_written(tmp_path, capsys):
+    run = acquire_run(tmp_path / "fresh")
+    assert not (run / "processed").exists()
+    assert process_main([str(run), "--quiet", "--passive-stage", "nosuchstage"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'nosuchstage' is not a stage of this run" in err[0]
+    assert "no_flow" in err[0]  # the stages it could be
+    assert not (run / "processed").exists()
