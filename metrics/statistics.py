@@ -34,6 +34,9 @@ _EXACT_MAX_N = 50
 _PERMUTATION_MAX_N = 13
 """Largest sample for an exhaustive permutation Wilcoxon test when there are ties or zeros."""
 
+_ROUNDING = 1e-9
+"""Paired differences whose spread is at most this share of the largest are one value."""
+
 
 @dataclass(frozen=True)
 class PairedTest:
@@ -126,18 +129,19 @@ def _has_ties(x: np.ndarray) -> bool:
 
 def _t_fields(x: np.ndarray, y: np.ndarray, res: Any, confidence: float) -> dict[str, float]:
     """The fields both tests report alike: each group's mean and SEM, and the t-test's
-    statistic, p and ``confidence`` interval (``res`` from scipy.stats.ttest_rel / _ind)."""
-    ci = res.confidence_interval(confidence_level=confidence)
+    statistic, p and ``confidence`` interval (``res`` from scipy.stats.ttest_rel / _ind; None:
+    no t-test, NaN)."""
+    ci = res.confidence_interval(confidence_level=confidence) if res is not None else None
     return dict(
         mean_a=float(x.mean()),
         sem_a=_sem(x),
         mean_b=float(y.mean()),
         sem_b=_sem(y),
-        ci_low=float(ci.low),
-        ci_high=float(ci.high),
+        ci_low=float(ci.low) if ci is not None else math.nan,
+        ci_high=float(ci.high) if ci is not None else math.nan,
         confidence=confidence,
-        t=float(res.statistic),
-        p=float(res.pvalue),
+        t=float(res.statistic) if res is not None else math.nan,
+        p=float(res.pvalue) if res is not None else math.nan,
     )
 
 
@@ -168,9 +172,14 @@ def paired_test(
     if n < 2:
         raise InputError(f"a, b: a paired test needs at least 2 complete pairs, got {n}")
     diff = x - y
-    res = stats.ttest_rel(x, y, alternative=alternative)
+    # every pair differing by the same amount, to rounding (a run compared with itself, twin
+    # runs of one seed): no spread to test the mean against, so no t-test (scipy would give
+    # t = inf or 1e16 and p ~ 0, with a precision-loss warning)
+    spread = float(np.ptp(diff))
+    constant = spread <= _ROUNDING * float(np.max(np.abs(diff)))
+    res = None if constant else stats.ttest_rel(x, y, alternative=alternative)
     sd = float(np.std(diff, ddof=1))
-    dz = float(diff.mean() / sd) if sd > 0 else math.nan
+    dz = float(diff.mean() / sd) if sd > 0 and not constant else math.nan
     nonzero = diff[diff != 0]
     if nonzero.size == 0:
         w_stat, w_p, method = math.nan, math.nan, "none (all differences zero)"
@@ -188,7 +197,7 @@ def paired_test(
         n=n,
         mean_difference=float(diff.mean()),
         sem_difference=_sem(diff),
-        df=int(res.df),
+        df=n - 1,
         cohen_dz=dz,
         hedges_gz=dz * hedges_correction(n - 1),
         wilcoxon_statistic=w_stat,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -101,6 +102,23 @@ def test_paired_drops_incomplete_pairs_and_checks_input():
         paired_test([[1, 2], [3, 4]], [1, 2])
     zero = paired_test([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
     assert math.isnan(zero.wilcoxon_p) and zero.wilcoxon_method.startswith("none")
+
+
+def test_pairs_that_all_differ_by_one_amount_have_no_t_test_and_no_warning():
+    """Twin runs of one seed: every pair differs by the same amount, to rounding. There is no
+    spread to test the mean against: t, p, the interval and dz are NaN (scipy's t-test would
+    give t = inf or ~1e16, p ~ 0, and a precision-loss warning on stderr)."""
+    a = np.array([0.1 + 0.2, 0.3, 0.3])  # differences 0.3 and 0.30000000000000004
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        twins = paired_test(a, np.zeros(3))
+        constant = paired_test([700.1, 700.1], [650.3, 650.3])
+    for r in (twins, constant):
+        assert math.isnan(r.t) and math.isnan(r.p) and math.isnan(r.cohen_dz)
+        assert math.isnan(r.ci_low) and math.isnan(r.ci_high) and r.df == r.n - 1
+    assert constant.mean_difference == pytest.approx(49.8)
+    # a real spread, however small against the mean, is tested
+    assert paired_test([1.0, 1.0 + 1e-6, 1.0], [0.0, 0.0, 0.0]).p < 1e-5
 
 
 def test_welch_against_hand_formula():
