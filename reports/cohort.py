@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -33,6 +34,9 @@ from elps.reports.content import METRICS_UNITS, RunOutcome
 from elps.reports.html import cohort_html
 from elps.reports.pdf import Document, write_pages
 from elps.reports.style import laid_out
+from elps.rundir import read_metadata
+
+log = logging.getLogger(__name__)
 
 COHORT_DIR = "cohort"
 DEFAULT_STAGES = ("no_flow", "flow")
@@ -141,10 +145,12 @@ def write_cohort_report(
     *,
     stages: tuple[str, str] | None = None,
     runs: Sequence[str | Path] = (),
+    notes: Sequence[str] = (),
 ) -> CohortReport:
     """Write the cohort report of ``metrics`` ({vessel: summarize_stages table}) into
     ``out_dir`` (module docstring), comparing ``stages`` (default :func:`compared_stages`).
-    ``runs``: the run directories, listed in the report."""
+    ``runs``: the run directories, listed in the report; ``notes``: said under the title
+    (and logged as warnings)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     table = cohort_table(metrics)
@@ -176,6 +182,9 @@ def write_cohort_report(
             f"{table.index.get_level_values('vessel').nunique()} vessels; paired two-tailed "
             f"t-tests (Wilcoxon signed-rank beside them), {stages[0]} − {stages[1]}."
         )
+    for note in notes:
+        log.warning("%s", note)
+    description = " ".join([description, *notes])
     title = "ELPS cohort report"
     shown = []
     if len(tests):
@@ -219,5 +228,25 @@ def write_runs_cohort(
     by :func:`vessel_ids`."""
     runs = [o.run_dir for o in outcomes]
     out = Path(out_dir) if out_dir is not None else common_parent(runs) / COHORT_DIR
-    metrics = dict(zip(vessel_ids(runs), (o.metrics for o in outcomes), strict=True))
-    return write_cohort_report(metrics, out, runs=runs)
+    vessels = vessel_ids(runs)
+    metrics = dict(zip(vessels, (o.metrics for o in outcomes), strict=True))
+    return write_cohort_report(metrics, out, runs=runs, notes=same_simulated_vessel(runs, vessels))
+
+
+def same_simulated_vessel(runs: Sequence[Path], vessels: Sequence[str]) -> list[str]:
+    """A note for each group of simulated runs that are one vessel: the same resolved
+    protocol and seed give the same simulated vessel, and its repeats add nothing to a
+    paired test (``elps-acquire --seed N`` gives each run its own)."""
+    groups: dict[tuple[str, object], list[str]] = {}
+    for run, vessel in zip(runs, vessels, strict=True):
+        meta = read_metadata(Path(run))
+        if meta.get("backend") == "sim":
+            key = (json.dumps(meta.get("protocol"), sort_keys=True), meta.get("seed"))
+            groups.setdefault(key, []).append(vessel)
+    return [
+        f"{', '.join(same)} are one simulated vessel (the same protocol and seed {seed}): "
+        "their differences are the same numbers, and a paired test of them says nothing; "
+        "acquire each with its own seed (elps-acquire --seed N)."
+        for (_, seed), same in groups.items()
+        if len(same) > 1
+    ]

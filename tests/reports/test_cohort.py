@@ -96,24 +96,45 @@ def test_a_value_with_a_single_complete_pair_is_left_out_of_the_tests():
     assert tests.loc["frequency", "n"] == 5
 
 
-def test_the_cohort_of_processed_runs_goes_into_cohort_beside_them(tmp_path):
-    outcomes = [
-        RunOutcome(
-            run_dir=tmp_path / "runs" / f"seed{k}",
-            processed_dir=tmp_path / "runs" / f"seed{k}" / "processed",
-            html=tmp_path / "runs" / f"seed{k}" / "processed" / "report.html",
-            pdf=tmp_path / "runs" / f"seed{k}" / "processed" / "report.pdf",
-            metrics=_metrics(a, b),
-            warnings=(),
+def _outcomes(tmp_path, seeds):
+    """Processed simulated runs of one protocol with these seeds (metadata.json only)."""
+    outcomes = []
+    for k, (seed, a, b) in enumerate(zip(seeds, NO_FLOW, FLOW, strict=False)):
+        run = tmp_path / "runs" / f"seed{k}"
+        run.mkdir(parents=True)
+        meta = {"backend": "sim", "seed": seed, "protocol": {"name": "validation", "seed": seed}}
+        (run / "metadata.json").write_text(json.dumps(meta))
+        outcomes.append(
+            RunOutcome(
+                run_dir=run,
+                processed_dir=run / "processed",
+                html=run / "processed" / "report.html",
+                pdf=run / "processed" / "report.pdf",
+                metrics=_metrics(a, b),
+                warnings=(),
+            )
         )
-        for k, (a, b) in enumerate(zip(NO_FLOW, FLOW, strict=True))
-    ]
-    report = write_runs_cohort(outcomes)
+    return outcomes
+
+
+def test_the_cohort_of_processed_runs_goes_into_cohort_beside_them(tmp_path):
+    report = write_runs_cohort(_outcomes(tmp_path, range(5)))
     assert report.out_dir == tmp_path / "runs" / "cohort"
     assert (tmp_path / "runs" / "cohort" / "cohort_report.pdf").is_file()
     assert report.table.index.get_level_values("vessel").unique().tolist() == [
         f"seed{k}" for k in range(5)
     ]
+    assert "one simulated vessel" not in (report.out_dir / "cohort_report.html").read_text()
+
+
+def test_simulated_runs_of_one_seed_are_named_as_one_vessel(tmp_path, caplog):
+    """Re-running the quickstart twice gives the same simulated vessel twice: the report
+    says so (and how to give each its own), the log warns."""
+    report = write_runs_cohort(_outcomes(tmp_path, [1, 1, 2, 1, 3]))
+    html = (report.out_dir / "cohort_report.html").read_text()
+    note = "seed0, seed1, seed3 are one simulated vessel (the same protocol and seed 1)"
+    assert note in html and "elps-acquire --seed N" in html
+    assert note in caplog.text
 
 
 def test_runs_without_diameter_give_a_cohort_report_without_tests(tmp_path):
