@@ -923,9 +923,10 @@ def process_and_report(
     its outputs and its report into ``RUN_DIR/processed/`` (``passive_stage``,
     ``passive_diameter_um``: :func:`build_run_report`). A passive stage the run does not
     have is refused before anything is written."""
-    names = [s["name"] for s in read_metadata(Path(run_dir)).get("stages") or []]
-    if passive_stage is not None and names:
-        check_passive_stage(passive_stage, names)
+    if passive_stage is not None and (Path(run_dir) / "metadata.json").is_file():
+        names = [s["name"] for s in read_metadata(Path(run_dir)).get("stages") or []]
+        if names:  # else (not a run: process_run says what it is) the late check stays
+            check_passive_stage(passive_stage, names)
     processed = process_run(run_dir, **{**options, "write": True})
     report = write_run_report(
         processed,
